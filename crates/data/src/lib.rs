@@ -1,0 +1,1 @@
+//! LeRobot datasets in and out. Arrives with issue 4.

@@ -1,0 +1,20 @@
+//! Transformer families and their Hugging Face checkpoints, on libtorch through `tch`.
+//!
+//! - [`nn`]: our thin layer over tch (Linear, Embedding, norms, rotary, attention, MLPs) whose
+//!   parameter paths read like the HF checkpoint keys.
+//! - [`checkpoint`]: `config.json` + (sharded) safetensors loading with errors that name the key.
+//! - [`qwen3`]: the Qwen3 decoder stack (shared by Qwen3-VL's text model and the Qwen3 causal LM).
+//! - [`qwen3_vl`]: the Qwen3-VL vision tower, multimodal RoPE index and the full model.
+//! - [`processor`]: the Qwen2-VL/Qwen3-VL image processor (smart resize, PIL-exact bicubic,
+//!   normalization, patch flattening).
+//! - [`prompt`]: tokenizer loading and the chat prompt with image placeholders.
+
+pub mod checkpoint;
+pub mod error;
+pub mod nn;
+pub mod processor;
+pub mod prompt;
+pub mod qwen3;
+pub mod qwen3_vl;
+
+pub use error::{ModelError, Result};

@@ -1,0 +1,68 @@
+//! Qwen3 causal LM parity against transformers on the tiny golden checkpoint: logits from
+//! prefix vectors + token embeddings, teacher-forced cross-entropy, gradients through the frozen
+//! weights into the prefix, greedy generation with a KV cache.
+
+mod common;
+
+use common::{fixtures, max_abs_diff_masked, rel_diff, Golden, TOL};
+use models::qwen3::Qwen3Lm;
+use tch::{Device, Kind, Reduction, Tensor};
+
+fn model() -> (tch::nn::VarStore, Qwen3Lm) {
+    let (mut vs, lm) =
+        Qwen3Lm::from_pretrained(&fixtures().join("qwen3_tiny"), Device::Cpu, Kind::Float).unwrap();
+    vs.freeze();
+    (vs, lm)
+}
+
+#[test]
+fn prefix_logits_loss_and_gradient() {
+    let (vs, lm) = model();
+    let g = Golden::load("lm_logits");
+    let prefix = g.get("prefix_embeds").set_requires_grad(true);
+    let tokens = lm.embed(&g.get("input_ids")).unwrap();
+    let embeds = Tensor::cat(&[&prefix, &tokens], 1);
+    let mask = g.get("attention_mask");
+    let hidden = lm.forward_embeds(&embeds, Some(&mask), None).unwrap();
+    let logits = lm.logits(&hidden).unwrap();
+    let d_logits = max_abs_diff_masked(&logits, &g.get("logits"), Some(&mask));
+
+    let labels = g.get("labels");
+    let l = logits.size()[1];
+    let v = logits.size()[2];
+    let loss = logits
+        .narrow(1, 0, l - 1)
+        .reshape([-1, v])
+        .cross_entropy_loss::<Tensor>(
+            &labels.narrow(1, 1, l - 1).reshape([-1]),
+            None,
+            Reduction::Mean,
+            -100,
+            0.0,
+        );
+    let d_loss = (loss.double_value(&[]) - g.get("loss").double_value(&[0])).abs();
+    loss.backward();
+    let r_grad = rel_diff(&prefix.grad(), &g.get("grad_prefix_embeds"));
+    println!("lm_logits: logits {d_logits:.2e}, loss {d_loss:.2e}, grad prefix rel {r_grad:.2e}");
+    assert!(d_logits <= TOL, "logits max|Δ| {d_logits:e}");
+    assert!(d_loss <= TOL, "loss |Δ| {d_loss:e}");
+    assert!(r_grad <= TOL, "grad prefix relative {r_grad:e}");
+    // frozen weights collect no gradient
+    for (name, t) in vs.variables() {
+        assert!(!t.grad().defined(), "frozen weight {name} got a gradient");
+    }
+}
+
+#[test]
+fn greedy_generation_matches() {
+    let (_vs, lm) = model();
+    let g = Golden::load("lm_generate");
+    let ids = g.get("input_ids");
+    let prompt_len = ids.size()[1] as usize;
+    let expected = g.i64_rows("generated_ids").remove(0);
+    let embeds = lm.embed(&ids).unwrap();
+    let new = lm
+        .generate_greedy(&embeds, expected.len() - prompt_len, None)
+        .unwrap();
+    assert_eq!(new, expected[prompt_len..], "greedy ids differ");
+}

@@ -1,0 +1,1 @@
+//! The openpi-compatible policy server. Arrives with issue 7.

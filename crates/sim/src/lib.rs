@@ -1,0 +1,1 @@
+//! The embedded tabletop benchmark. Arrives with issue 5.

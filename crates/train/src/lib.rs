@@ -1,0 +1,1 @@
+//! The training loop. Arrives with issue 6.

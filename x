@@ -1,0 +1,83 @@
+#!/usr/bin/env bash
+# dualcot's launcher: finds (or installs) libtorch and runs cargo with the environment tch needs,
+# so nobody sets LD_LIBRARY_PATH by hand.
+#
+#   ./x demo            end-to-end run on the embedded default (installs what is missing)
+#   ./x test            fmt check, clippy, and the whole test suite in release mode
+#   ./x run -- ARGS     run the `dualcot` binary (release) with ARGS
+#   ./x cargo ARGS      any cargo command with the libtorch environment set
+#   ./x env             print the exports, for `eval "$(./x env)"`
+#
+# libtorch comes from PyPI torch==2.11.0 in the project venv `.venv` (created on first use), or
+# from a Python that already has torch 2.11: DUALCOT_PYTHON=/path/to/python ./x test
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+torch_version="2.11.0"
+
+python_with_torch() {
+  if [[ -n "${DUALCOT_PYTHON:-}" ]]; then
+    echo "$DUALCOT_PYTHON"
+    return
+  fi
+  local venv="$root/.venv"
+  if ! "$venv/bin/python" -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '$torch_version')" 2>/dev/null; then
+    echo "x: installing torch==$torch_version into $venv (one time, ~4.6 GB)" >&2
+    python3 -m venv "$venv"
+    "$venv/bin/python" -m pip install -q --disable-pip-version-check "torch==$torch_version" >&2
+  fi
+  echo "$venv/bin/python"
+}
+
+setup_env() {
+  local py
+  py="$(python_with_torch)"
+  local found
+  found="$("$py" -c 'import torch; print(torch.__version__.split("+")[0])' 2>/dev/null || true)"
+  if [[ "$found" != "$torch_version" ]]; then
+    echo "x: $py has torch '${found:-none}', dualcot's tch 0.24 needs torch $torch_version" >&2
+    exit 1
+  fi
+  local torch_lib
+  torch_lib="$("$py" -c 'import os, torch; print(os.path.join(os.path.dirname(torch.__file__), "lib"))')"
+  export LIBTORCH_USE_PYTORCH=1
+  export PYTHON_SYS_EXECUTABLE="$py"
+  export PATH="$(dirname "$py"):$PATH"
+  export LD_LIBRARY_PATH="$torch_lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+  export DUALCOT_PYTHON="$py"
+}
+
+cmd="${1:-help}"
+shift || true
+case "$cmd" in
+  test)
+    setup_env
+    cd "$root"
+    cargo fmt --all -- --check
+    cargo clippy --release --workspace --all-targets -- -D warnings
+    cargo test --release --workspace "$@"
+    ;;
+  demo)
+    setup_env
+    cd "$root"
+    cargo run --release -p cli --bin dualcot -- demo "$@"
+    ;;
+  run)
+    setup_env
+    cd "$root"
+    [[ "${1:-}" == "--" ]] && shift
+    cargo run --release -q -p cli --bin dualcot -- "$@"
+    ;;
+  cargo)
+    setup_env
+    cd "$root"
+    cargo "$@"
+    ;;
+  env)
+    setup_env
+    printf 'export LIBTORCH_USE_PYTORCH=1 PYTHON_SYS_EXECUTABLE=%q LD_LIBRARY_PATH=%q\n' "$PYTHON_SYS_EXECUTABLE" "$LD_LIBRARY_PATH"
+    ;;
+  *)
+    sed -n '2,13p' "$0" | sed 's/^# \{0,1\}//'
+    [[ "$cmd" == help ]] || exit 2
+    ;;
+esac
