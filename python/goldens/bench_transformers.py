@@ -19,6 +19,7 @@ import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -26,43 +27,11 @@ import transformers
 from transformers import Qwen3VLConfig
 from transformers.models.qwen3_vl.modeling_qwen3_vl import Qwen3VLModel
 
-# The tiny golden config (same values as make_goldens.QWEN3VL_TINY_CONFIG; checked in main()).
-TINY_CONFIG = {
-    "text_config": {
-        "vocab_size": 512,
-        "hidden_size": 64,
-        "intermediate_size": 128,
-        "num_hidden_layers": 3,
-        "num_attention_heads": 4,
-        "num_key_value_heads": 2,
-        "head_dim": 32,
-        "rope_theta": 5000000.0,
-        "rope_scaling": {"rope_type": "default", "mrope_section": [6, 5, 5], "mrope_interleaved": True},
-        "rms_norm_eps": 1e-6,
-        "max_position_embeddings": 4096,
-        "tie_word_embeddings": True,
-        "hidden_act": "silu",
-    },
-    "vision_config": {
-        "depth": 3,
-        "hidden_size": 32,
-        "intermediate_size": 64,
-        "num_heads": 2,
-        "patch_size": 16,
-        "temporal_patch_size": 2,
-        "spatial_merge_size": 2,
-        "in_channels": 3,
-        "out_hidden_size": 64,
-        "num_position_embeddings": 64,
-        "deepstack_visual_indexes": [0, 2],
-        "hidden_act": "gelu_pytorch_tanh",
-    },
-    "image_token_id": 505,
-    "video_token_id": 506,
-    "vision_start_token_id": 503,
-    "vision_end_token_id": 504,
-    "tie_word_embeddings": True,
-}
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import make_goldens  # noqa: E402
+
+# The tiny config is the golden checkpoint's own, so the two cannot drift apart.
+TINY_CONFIG = make_goldens.QWEN3VL_TINY_CONFIG
 
 # A "small" Qwen3-VL: real vocabulary and special-token ids, 8 text layers, 4 vision blocks.
 SMALL_CONFIG = {
@@ -149,14 +118,6 @@ def main() -> None:
     parser.add_argument("--json", action="store_true", help="end with one JSON line of the results")
     parser.add_argument("--print-config", action="store_true", help="print Qwen3VLConfig.to_dict() as JSON and exit")
     args = parser.parse_args()
-
-    try:  # keep the tiny config in step with the goldens
-        sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parent))
-        import make_goldens
-
-        assert make_goldens.QWEN3VL_TINY_CONFIG == TINY_CONFIG, "TINY_CONFIG differs from make_goldens"
-    except ImportError:
-        pass
 
     cfg = CONFIGS[args.config]
     config = Qwen3VLConfig(**json.loads(json.dumps(cfg)))

@@ -1,1 +1,81 @@
-fn main() {}
+//! `dualcot`: the command-line entry point. Parsing and wiring only; the work is done by the
+//! library crates.
+
+mod bench;
+mod vlm_forward;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "dualcot",
+    version,
+    about = "DualCoT-VLA in Rust: train, serve and inspect a vision-language-action policy"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run the offline end-to-end job on the embedded defaults.
+    Demo(DemoArgs),
+    /// Run a Qwen3-VL checkpoint on one image + prompt and save the tensors.
+    VlmForward(vlm_forward::Args),
+    /// Benchmarks.
+    Bench {
+        #[command(subcommand)]
+        which: bench::Which,
+    },
+}
+
+#[derive(clap::Args)]
+struct DemoArgs {
+    /// Where the demo writes its outputs.
+    #[arg(long, default_value = "runs/demo")]
+    out: std::path::PathBuf,
+}
+
+fn main() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_target(false)
+        .init();
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Demo(args) => demo(&args),
+        Command::VlmForward(args) => vlm_forward::run(&args),
+        Command::Bench { which } => bench::run(which),
+    }
+}
+
+/// Until the training issue lands, the demo runs the backbone end to end on the tiny
+/// transformers-made checkpoint and image shipped in `fixtures/`, and says so.
+fn demo(args: &DemoArgs) -> Result<()> {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let fixtures = root.join("fixtures");
+    println!("dualcot demo: training and closed-loop evaluation arrive with the policy, data and training issues;");
+    println!(
+        "for now this runs the Qwen3-VL backbone on the tiny parity checkpoint and its image."
+    );
+    let forward = vlm_forward::Args {
+        model: fixtures.join("qwen3vl_tiny"),
+        image: fixtures.join("images/forward_64x96.png"),
+        prompt: "pick up the red block and place it in the bowl".into(),
+        out: args.out.join("vlm_forward.safetensors"),
+        device: "cpu".into(),
+        dtype: "f32".into(),
+    };
+    vlm_forward::run(&forward)
+}

@@ -8,10 +8,16 @@
 //! - [`processor`]: the Qwen2-VL/Qwen3-VL image processor (smart resize, PIL-exact bicubic,
 //!   normalization, patch flattening).
 //! - [`prompt`]: tokenizer loading and the chat prompt with image placeholders.
+//! - [`bench`]: synthetic prompts and timing for forward benchmarks.
+//! - [`presets`]: named shapes (`tiny`, `small`, the real 2B/4B/0.6B).
+//! - [`pipeline`]: a checkpoint directory loaded end to end (image + prompt -> hidden states).
 
+pub mod bench;
 pub mod checkpoint;
 pub mod error;
 pub mod nn;
+pub mod pipeline;
+pub mod presets;
 pub mod processor;
 pub mod prompt;
 pub mod qwen3;

@@ -66,3 +66,29 @@ fn greedy_generation_matches() {
         .unwrap();
     assert_eq!(new, expected[prompt_len..], "greedy ids differ");
 }
+
+#[test]
+fn kv_cache_chunks_equal_one_pass_and_reset_reuses_it() {
+    let (_vs, lm) = model();
+    let _guard = tch::no_grad_guard();
+    let g = Golden::load("lm_generate");
+    let embeds = lm.embed(&g.get("input_ids")).unwrap();
+    let full = lm.forward_embeds(&embeds, None, None).unwrap();
+    let n = embeds.size()[1];
+    let split = n / 2;
+    let mut cache = models::qwen3::KvCache::new(lm.model.num_layers());
+    for _round in 0..2 {
+        let _prefix = lm
+            .forward_embeds(&embeds.narrow(1, 0, split), None, Some(&mut cache))
+            .unwrap();
+        assert_eq!(cache.seq_len(), split);
+        let rest = lm
+            .forward_embeds(&embeds.narrow(1, split, n - split), None, Some(&mut cache))
+            .unwrap();
+        assert_eq!(cache.seq_len(), n);
+        let d = common::max_abs_diff(&rest, &full.narrow(1, split, n - split));
+        assert!(d <= 1e-5, "cached chunk vs one pass max|Δ| {d:e}");
+        cache.reset();
+        assert_eq!(cache.seq_len(), 0);
+    }
+}

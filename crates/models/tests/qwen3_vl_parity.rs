@@ -161,3 +161,47 @@ fn text_only_forward_uses_plain_positions() {
     assert_eq!(pos, [0, 1, 2, 3, 4].repeat(3));
     assert_eq!(out.rope_deltas, vec![0]);
 }
+
+#[test]
+fn same_size_images_are_batched_like_separate_runs() {
+    // several equal-size images take the batched attention path; it must equal one-by-one
+    let _guard = tch::no_grad_guard();
+    let g = Golden::load("vl_single");
+    let m = model();
+    let a = g.get("pixel_values");
+    let b = &a * 0.5 - 0.1;
+    let grid = [1, 4, 4];
+    let both = m
+        .visual
+        .forward(&Tensor::cat(&[&a, &b], 0), &[grid, grid])
+        .unwrap();
+    let one = m.visual.forward(&a, &[grid]).unwrap();
+    let two = m.visual.forward(&b, &[grid]).unwrap();
+    let separate = Tensor::cat(&[&one.image_embeds, &two.image_embeds], 0);
+    let d = max_abs_diff(&both.image_embeds, &separate);
+    assert!(d <= 1e-5, "batched vs separate max|Δ| {d:e}");
+    for (level, ds) in both.deepstack.iter().enumerate() {
+        let sep = Tensor::cat(&[&one.deepstack[level], &two.deepstack[level]], 0);
+        assert!(max_abs_diff(ds, &sep) <= 1e-5, "deepstack level {level}");
+    }
+}
+
+#[test]
+fn half_precision_checkpoints_load_and_stay_close() {
+    let _guard = tch::no_grad_guard();
+    let g = Golden::load("vl_single");
+    let reference = g.get("last_hidden_state");
+    let scale = reference.abs().max().double_value(&[]);
+    for (kind, tol) in [(Kind::BFloat16, 0.05), (Kind::Half, 0.01)] {
+        let (vs, m) =
+            Qwen3Vl::from_pretrained(&fixtures().join("qwen3vl_tiny"), Device::Cpu, kind).unwrap();
+        assert!(vs.variables().values().all(|t| t.kind() == kind));
+        let mut inp = inputs(&g);
+        inp.pixel_values = inp.pixel_values.map(|p| p.to_kind(kind));
+        let out = m.forward(&inp).unwrap();
+        assert_eq!(out.last_hidden_state.kind(), kind);
+        let rel = max_abs_diff(&out.last_hidden_state, &reference) / scale;
+        println!("{kind:?}: hidden max|Δ| / max|ref| = {rel:.2e}");
+        assert!(rel <= tol, "{kind:?} relative error {rel:e}");
+    }
+}

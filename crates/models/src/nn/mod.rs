@@ -14,12 +14,36 @@ use crate::Result;
 use tch::nn::{Init, Path};
 use tch::{Kind, Tensor};
 
-/// Initialisation used when a model is built without a checkpoint (tests, benchmarks, training
-/// from scratch): HF's normal(0, 0.02) for weights.
-const WEIGHT_INIT: Init = Init::Randn {
-    mean: 0.,
-    stdev: 0.02,
-};
+thread_local! {
+    static SKIP_INIT: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// While the guard lives, new weights on this thread are zeros instead of random: a model about
+/// to be overwritten by a checkpoint should not spend seconds drawing billions of normals.
+pub struct SkipInit(bool);
+
+pub fn skip_init() -> SkipInit {
+    SkipInit(SKIP_INIT.with(|s| s.replace(true)))
+}
+
+impl Drop for SkipInit {
+    fn drop(&mut self) {
+        SKIP_INIT.with(|s| s.set(self.0));
+    }
+}
+
+/// Initialisation of weight matrices when a model is built without a checkpoint (tests,
+/// benchmarks, training from scratch): HF's normal(0, 0.02).
+pub fn weight_init() -> Init {
+    if SKIP_INIT.with(|s| s.get()) {
+        Init::Const(0.)
+    } else {
+        Init::Randn {
+            mean: 0.,
+            stdev: 0.02,
+        }
+    }
+}
 
 /// `y = x Wᵀ + b`, weight `[out, in]` as in PyTorch and the checkpoints.
 #[derive(Debug)]
@@ -30,7 +54,7 @@ pub struct Linear {
 
 impl Linear {
     pub fn new(p: Path, in_dim: i64, out_dim: i64, bias: bool) -> Result<Self> {
-        let weight = p.f_var("weight", &[out_dim, in_dim], WEIGHT_INIT)?;
+        let weight = p.f_var("weight", &[out_dim, in_dim], weight_init())?;
         let bias = if bias {
             Some(p.f_var("bias", &[out_dim], Init::Const(0.))?)
         } else {
@@ -52,7 +76,7 @@ pub struct Embedding {
 
 impl Embedding {
     pub fn new(p: Path, vocab: i64, dim: i64) -> Result<Self> {
-        let weight = p.f_var("weight", &[vocab, dim], WEIGHT_INIT)?;
+        let weight = p.f_var("weight", &[vocab, dim], weight_init())?;
         Ok(Self { weight })
     }
 

@@ -2,9 +2,8 @@
 //! (tied to the token embedding unless the checkpoint has `lm_head.weight`). In DualCoT it is the
 //! frozen auxiliary decoder: it reads prefix vectors + embedded CoT tokens.
 
-use super::{KvCache, TextConfig, TextModel};
+use super::{KvCache, LmHead, TextConfig, TextModel};
 use crate::checkpoint::{read_json, Weights};
-use crate::nn::Linear;
 use crate::{ModelError, Result};
 use std::path::Path;
 use tch::nn::VarStore;
@@ -13,24 +12,18 @@ use tch::{Device, Kind, Tensor};
 #[derive(Debug)]
 pub struct Qwen3Lm {
     pub model: TextModel,
-    /// `None` when tied to `model.embed_tokens`.
-    lm_head: Option<Linear>,
+    lm_head: LmHead,
 }
 
 impl Qwen3Lm {
     /// Builds the modules under `p` (keys `p.model.*`, `p.lm_head.weight`).
     pub fn new(p: tch::nn::Path, cfg: &TextConfig) -> Result<Self> {
         let model = TextModel::new(&p / "model", cfg)?;
-        let lm_head = if cfg.tie_word_embeddings.unwrap_or(false) {
-            None
-        } else {
-            Some(Linear::new(
-                &p / "lm_head",
-                cfg.hidden_size,
-                cfg.vocab_size,
-                false,
-            )?)
-        };
+        let lm_head = LmHead::new(
+            &p / "lm_head",
+            cfg,
+            cfg.tie_word_embeddings.unwrap_or(false),
+        )?;
         Ok(Self { model, lm_head })
     }
 
@@ -47,8 +40,11 @@ impl Qwen3Lm {
     pub fn from_pretrained(dir: &Path, device: Device, kind: Kind) -> Result<(VarStore, Self)> {
         let cfg = Self::read_config(dir)?;
         let mut vs = VarStore::new(device);
-        let lm = Self::new(vs.root(), &cfg)?;
         vs.set_kind(kind);
+        let lm = {
+            let _zeros = crate::nn::skip_init();
+            Self::new(vs.root(), &cfg)?
+        };
         Weights::open(dir)?.load_into(&vs, |_| vec![])?;
         Ok((vs, lm))
     }
@@ -86,10 +82,7 @@ impl Qwen3Lm {
 
     /// Vocabulary logits `[.., vocab]` of hidden states.
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
-        match &self.lm_head {
-            Some(head) => head.forward(hidden),
-            None => Ok(hidden.f_linear::<Tensor>(&self.model.embed_tokens.weight, None)?),
-        }
+        self.lm_head.logits(hidden, &self.model.embed_tokens)
     }
 
     /// Greedy decoding of `max_new` tokens after the prompt `embeds` `[1, L, d]` with a KV cache;

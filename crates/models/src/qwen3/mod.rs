@@ -225,6 +225,28 @@ pub struct Deepstack<'a> {
     pub embeds: &'a [Tensor],
 }
 
+/// The LM head: its own `lm_head.weight`, or the token embedding when the checkpoint ties them.
+#[derive(Debug)]
+pub(crate) struct LmHead(Option<Linear>);
+
+impl LmHead {
+    pub(crate) fn new(p: Path, cfg: &TextConfig, tied: bool) -> Result<Self> {
+        Ok(Self(if tied {
+            None
+        } else {
+            Some(Linear::new(p, cfg.hidden_size, cfg.vocab_size, false)?)
+        }))
+    }
+
+    /// Vocabulary logits `[.., vocab]` of hidden states.
+    pub(crate) fn logits(&self, hidden: &Tensor, embedding: &Embedding) -> Result<Tensor> {
+        match &self.0 {
+            Some(head) => head.forward(hidden),
+            None => Ok(hidden.f_linear::<Tensor>(&embedding.weight, None)?),
+        }
+    }
+}
+
 /// Token embedding + decoder layers + final norm, under `<prefix>.embed_tokens`,
 /// `<prefix>.layers.N`, `<prefix>.norm`.
 #[derive(Debug)]

@@ -13,8 +13,7 @@ pub use rope_index::{rope_index, RopeIndex, VisionTokens};
 pub use vision::{GridThw, VisionModel, VisionOutput};
 
 use crate::checkpoint::Weights;
-use crate::nn::Linear;
-use crate::qwen3::{Deepstack, KvCache, TextModel};
+use crate::qwen3::{Deepstack, KvCache, LmHead, TextModel};
 use crate::{ModelError, Result};
 use std::path::Path;
 use tch::nn::VarStore;
@@ -24,7 +23,7 @@ use tch::{Device, Kind, Tensor};
 pub struct Qwen3Vl {
     pub visual: VisionModel,
     pub language_model: TextModel,
-    lm_head: Option<Linear>,
+    lm_head: LmHead,
     pub config: Qwen3VlConfig,
 }
 
@@ -55,17 +54,7 @@ impl Qwen3Vl {
     /// Builds the modules under `p` (`p.model.visual`, `p.model.language_model`, `p.lm_head`).
     pub fn new(p: tch::nn::Path, cfg: &Qwen3VlConfig) -> Result<Self> {
         let model = &p / "model";
-        let lm_head = if cfg.tied_embeddings() {
-            None
-        } else {
-            let t = &cfg.text_config;
-            Some(Linear::new(
-                &p / "lm_head",
-                t.hidden_size,
-                t.vocab_size,
-                false,
-            )?)
-        };
+        let lm_head = LmHead::new(&p / "lm_head", &cfg.text_config, cfg.tied_embeddings())?;
         Ok(Self {
             visual: VisionModel::new(&model / "visual", &cfg.vision_config)?,
             language_model: TextModel::new(&model / "language_model", &cfg.text_config)?,
@@ -79,8 +68,11 @@ impl Qwen3Vl {
     pub fn from_pretrained(dir: &Path, device: Device, kind: Kind) -> Result<(VarStore, Self)> {
         let cfg = Qwen3VlConfig::from_file(&dir.join("config.json"))?;
         let mut vs = VarStore::new(device);
-        let model = Self::new(vs.root(), &cfg)?;
         vs.set_kind(kind);
+        let model = {
+            let _zeros = crate::nn::skip_init();
+            Self::new(vs.root(), &cfg)?
+        };
         Weights::open(dir)?.load_into(&vs, checkpoint_aliases)?;
         Ok((vs, model))
     }
@@ -198,10 +190,8 @@ impl Qwen3Vl {
 
     /// Vocabulary logits of hidden states.
     pub fn logits(&self, hidden: &Tensor) -> Result<Tensor> {
-        match &self.lm_head {
-            Some(head) => head.forward(hidden),
-            None => Ok(hidden.f_linear::<Tensor>(&self.language_model.embed_tokens.weight, None)?),
-        }
+        self.lm_head
+            .logits(hidden, &self.language_model.embed_tokens)
     }
 
     /// Greedy decoding of up to `max_new` tokens for one prompt (batch 1), with a KV cache and

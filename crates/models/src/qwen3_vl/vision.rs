@@ -40,14 +40,7 @@ impl PatchEmbed {
             cfg.patch_size,
             cfg.patch_size,
         ];
-        let weight = p.f_var(
-            "weight",
-            &shape,
-            Init::Randn {
-                mean: 0.,
-                stdev: 0.02,
-            },
-        )?;
+        let weight = p.f_var("weight", &shape, nn::weight_init())?;
         let bias = p.f_var("bias", &[cfg.hidden_size], Init::Const(0.))?;
         Ok(Self { weight, bias })
     }
