@@ -80,12 +80,12 @@ impl Timings {
 
 /// Runs `f` `warmup` times, then `runs` times timed; on CUDA each run ends with a device
 /// synchronisation so the time covers the kernels, not just their launch.
-pub fn time_runs(
+pub fn time_runs<E>(
     device: Device,
     warmup: usize,
     runs: usize,
-    mut f: impl FnMut() -> Result<()>,
-) -> Result<Timings> {
+    mut f: impl FnMut() -> std::result::Result<(), E>,
+) -> std::result::Result<Timings, E> {
     let sync = || {
         if let Device::Cuda(i) = device {
             tch::Cuda::synchronize(i as i64);

@@ -172,18 +172,23 @@ impl Weights {
             .unwrap_or_else(|| self.dir.clone())
     }
 
-    /// Copies every variable of `vs` from the checkpoint, converting dtype and device. A
-    /// variable named `name` is looked up under `name`, then under each of `aliases(name)` (for
-    /// checkpoints saved with an older key layout). Returns the checkpoint keys that were not
-    /// used (e.g. a vision tower a text-only model ignores).
+    /// Copies every variable of `vs` whose name starts with `prefix` from the checkpoint,
+    /// converting dtype and device. A variable `prefix + name` is looked up under `name`, then
+    /// under each of `aliases(name)` (for checkpoints saved with an older key layout). Returns
+    /// the checkpoint keys that were not used (e.g. a vision tower a text-only model ignores).
     pub fn load_into(
         &self,
         vs: &VarStore,
+        prefix: &str,
         aliases: impl Fn(&str) -> Vec<String>,
     ) -> Result<Vec<String>> {
         let _no_grad = tch::no_grad_guard();
         let mut used = std::collections::HashSet::new();
-        let mut variables: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+        let mut variables: Vec<(String, Tensor)> = vs
+            .variables()
+            .into_iter()
+            .filter_map(|(name, t)| Some((name.strip_prefix(prefix)?.to_owned(), t)))
+            .collect();
         variables.sort_by(|a, b| a.0.cmp(&b.0));
         for (name, mut var) in variables {
             let key = std::iter::once(name.clone())

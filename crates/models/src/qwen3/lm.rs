@@ -45,7 +45,7 @@ impl Qwen3Lm {
             let _zeros = crate::nn::skip_init();
             Self::new(vs.root(), &cfg)?
         };
-        Weights::open(dir)?.load_into(&vs, |_| vec![])?;
+        Weights::open(dir)?.load_into(&vs, "", |_| vec![])?;
         Ok((vs, lm))
     }
 

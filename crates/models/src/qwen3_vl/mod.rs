@@ -73,7 +73,7 @@ impl Qwen3Vl {
             let _zeros = crate::nn::skip_init();
             Self::new(vs.root(), &cfg)?
         };
-        Weights::open(dir)?.load_into(&vs, checkpoint_aliases)?;
+        Weights::open(dir)?.load_into(&vs, "", checkpoint_aliases)?;
         Ok((vs, model))
     }
 
@@ -202,6 +202,28 @@ impl Qwen3Vl {
         max_new: usize,
         eos: Option<i64>,
     ) -> Result<Vec<i64>> {
+        Ok(self.generate(inputs, max_new, eos, false)?.ids)
+    }
+
+    /// As [`Self::generate_greedy`], and also the final hidden states of the whole sequence,
+    /// prompt and generated tokens alike (`[1, L + n, d]`) — what an AR-CoT policy conditions
+    /// its action head on.
+    pub fn generate_with_hidden(
+        &self,
+        inputs: &VlInputs,
+        max_new: usize,
+        eos: Option<i64>,
+    ) -> Result<Generation> {
+        self.generate(inputs, max_new, eos, true)
+    }
+
+    fn generate(
+        &self,
+        inputs: &VlInputs,
+        max_new: usize,
+        eos: Option<i64>,
+        keep_hidden: bool,
+    ) -> Result<Generation> {
         let _guard = tch::no_grad_guard();
         if inputs.input_ids.size().first() != Some(&1) {
             return Err(ModelError::input(
@@ -224,13 +246,15 @@ impl Qwen3Vl {
             None,
             Some(&mut cache),
         )?;
-        let mut out = Vec::with_capacity(max_new);
+        let mut all_hidden = vec![hidden.shallow_clone()];
+        let mut ids = Vec::with_capacity(max_new);
         for _ in 0..max_new {
             let last = hidden.f_narrow(1, hidden.size()[1] - 1, 1)?;
             let next = self.logits(&last)?.f_argmax(-1, false)?; // [1, 1]
             let id = next.int64_value(&[0, 0]);
-            out.push(id);
-            if Some(id) == eos || out.len() == max_new {
+            ids.push(id);
+            let done = Some(id) == eos || ids.len() == max_new;
+            if done && !keep_hidden {
                 break;
             }
             let pos = cache.seq_len() + deltas[0];
@@ -242,9 +266,33 @@ impl Qwen3Vl {
                 None,
                 Some(&mut cache),
             )?;
+            all_hidden.push(hidden.shallow_clone());
+            if done {
+                break;
+            }
         }
-        Ok(out)
+        let hidden = if keep_hidden {
+            Some(Tensor::f_cat(&all_hidden, 1)?)
+        } else {
+            None
+        };
+        Ok(Generation { ids, hidden })
     }
+
+    /// Copies a Hugging Face Qwen3-VL checkpoint into the variables of `vs` under `prefix`
+    /// (e.g. `vlm.` when the model was built at `vs.root() / "vlm"`).
+    pub fn load_weights(vs: &VarStore, prefix: &str, dir: &Path) -> Result<()> {
+        Weights::open(dir)?.load_into(vs, prefix, checkpoint_aliases)?;
+        Ok(())
+    }
+}
+
+/// Output of greedy generation.
+#[derive(Debug)]
+pub struct Generation {
+    pub ids: Vec<i64>,
+    /// `[1, L + n, d]` when asked for.
+    pub hidden: Option<Tensor>,
 }
 
 /// Older key layouts of the same weights: Qwen2-VL-style `visual.*` / `model.*` files.

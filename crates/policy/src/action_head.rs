@@ -1,0 +1,722 @@
+//! The flow-matching action head: a DiT in the style of GR00T N1.5 and starVLA's "QwenGR00T".
+//!
+//! It predicts the velocity `v_θ(a_t, t | H_vlm, s)` of the straight path
+//! `a_t = t·A + (1 − t)·a_0` (t = 0 is noise `a_0 ~ N(0, I)`, t = 1 the action chunk `A`), whose
+//! target is `A − a_0` (see [`crate::flow_matching`]).
+//!
+//! Token sequence: `[state token?] ++ [future tokens] ++ [action tokens]`, where an action token is
+//! `W3(swish(W2([W1(a_t); τ(t)]))) + pos` (GR00T's action encoder). Blocks interleave: even blocks
+//! cross-attend to the VLM features H_vlm, odd blocks self-attend. Each block is
+//! `x += attn(AdaLN(x, temb))`, `x += FF(LN(x))`, with `AdaLN(x) = LN(x)·(1 + scale) + shift`,
+//! `(scale, shift) = Linear(SiLU(temb))`. The output is `LN(x)·(1 + scale) + shift` with
+//! `(shift, scale) = proj_out_1(SiLU(temb))` (reverse order, as GR00T), then `proj_out_2`, and the
+//! last `horizon` tokens go through the action decoder MLP.
+//!
+//! The cross-attention keys/values only depend on H_vlm, so [`ActionHead::context`] computes them
+//! once per chunk ([`DitContext`]) and every Euler step reuses them; the references recompute
+//! them at every step. Parameter names follow starVLA's checkpoint keys
+//! (`model.transformer_blocks.0.attn1.to_q`, `action_encoder.layer1`, `future_tokens`, ...).
+
+use crate::{PolicyError, Result};
+use models::nn::{attend, weight_init, Activation, LayerNorm, Linear};
+use tch::nn::{Init, Path};
+use tch::{Device, Kind, Tensor};
+
+/// GR00T discretises t ∈ [0, 1] into this many buckets before embedding it.
+pub const TIME_BUCKETS: f64 = 1000.0;
+/// Width of the sinusoidal time features fed to the timestep MLP.
+const TIME_PROJ_DIM: i64 = 256;
+const ADA_NORM_EPS: f64 = 1e-5;
+const FF_NORM_EPS: f64 = 1e-5;
+const OUT_NORM_EPS: f64 = 1e-6;
+
+/// Sizes of the DiT action head.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct DitConfig {
+    /// Transformer blocks (even ones cross-attend to H_vlm, odd ones self-attend).
+    pub layers: i64,
+    pub heads: i64,
+    pub head_dim: i64,
+    /// Learned tokens between the state token and the action tokens (GR00T: 32; may be 0).
+    pub future_tokens: i64,
+    /// Rows of the learned position embedding: the longest action chunk the head accepts.
+    pub max_horizon: i64,
+    /// Hidden width of the state encoder MLP.
+    pub state_hidden: i64,
+    /// Hidden width of the action decoder MLP.
+    pub decoder_hidden: i64,
+    /// Width of the DiT output projection (the action decoder's input).
+    pub output_dim: i64,
+}
+
+impl DitConfig {
+    pub const PRESETS: [&'static str; 3] = ["dit-b", "dit-l", "tiny"];
+
+    /// `dit-b` (12 heads × 64), `dit-l` (32 heads × 48), both 16 blocks as starVLA; `tiny` for tests.
+    pub fn preset(name: &str) -> Result<Self> {
+        let big = |heads, head_dim| DitConfig {
+            layers: 16,
+            heads,
+            head_dim,
+            future_tokens: 32,
+            max_horizon: 1024,
+            state_hidden: 1024,
+            decoder_hidden: 1024,
+            output_dim: 1024,
+        };
+        match name {
+            "dit-b" => Ok(big(12, 64)),
+            "dit-l" => Ok(big(32, 48)),
+            "tiny" => Ok(DitConfig {
+                layers: 2,
+                heads: 2,
+                head_dim: 16,
+                future_tokens: 4,
+                max_horizon: 32,
+                state_hidden: 32,
+                decoder_hidden: 32,
+                output_dim: 32,
+            }),
+            other => Err(PolicyError::config(
+                "preset",
+                format!(
+                    "unknown DiT preset `{other}`; known presets: {}",
+                    Self::PRESETS.join(", ")
+                ),
+            )),
+        }
+    }
+
+    /// The DiT's inner width `heads · head_dim`.
+    pub fn width(&self) -> i64 {
+        self.heads * self.head_dim
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let positive = [
+            ("layers", self.layers),
+            ("heads", self.heads),
+            ("head_dim", self.head_dim),
+            ("max_horizon", self.max_horizon),
+            ("state_hidden", self.state_hidden),
+            ("decoder_hidden", self.decoder_hidden),
+            ("output_dim", self.output_dim),
+        ];
+        for (field, value) in positive {
+            if value < 1 {
+                return Err(PolicyError::config(
+                    field,
+                    format!("must be positive, got {value}"),
+                ));
+            }
+        }
+        if self.future_tokens < 0 {
+            return Err(PolicyError::config(
+                "future_tokens",
+                format!("must be zero or more, got {}", self.future_tokens),
+            ));
+        }
+        // The action encoder's sinusoidal time code has `width` channels: half cos, half sin.
+        if self.width() % 2 != 0 {
+            return Err(PolicyError::config(
+                "head_dim",
+                format!(
+                    "heads · head_dim = {} must be even (sinusoidal time encoding)",
+                    self.width()
+                ),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// `[cos(x·f_i), sin(x·f_i)]` with `f_i = exp(−ln(10000)·i/half)`, `i < half = width/2`, for a
+/// float tensor `x` of any shape; returns `[.., width]` in f32.
+pub fn sinusoidal(x: &Tensor, width: i64) -> Result<Tensor> {
+    let half = width / 2;
+    let device = x.device();
+    let freqs = Tensor::f_arange(half, (Kind::Float, device))?
+        .f_mul_scalar(-(10000f64).ln() / half as f64)?
+        .f_exp()?;
+    let args = x.f_to_kind(Kind::Float)?.f_unsqueeze(-1)?.f_mul(&freqs)?;
+    Ok(Tensor::f_cat(&[args.f_cos()?, args.f_sin()?], -1)?)
+}
+
+/// `nn.Linear` with PyTorch's default init, `U(±1/√fan_in)` for weight and bias, which the
+/// reference DiT and MLPs keep (only the embeddings get normal(0, 0.02)); zeros while a
+/// `models::nn::skip_init` guard lives.
+fn linear(p: Path, in_dim: i64, out_dim: i64) -> Result<Linear> {
+    let bound = 1.0 / (in_dim as f64).sqrt();
+    let init = match weight_init() {
+        Init::Const(c) => Init::Const(c),
+        _ => Init::Uniform {
+            lo: -bound,
+            up: bound,
+        },
+    };
+    Ok(Linear {
+        weight: p.f_var("weight", &[out_dim, in_dim], init)?,
+        bias: Some(p.f_var("bias", &[out_dim], init)?),
+    })
+}
+
+/// LayerNorm without affine parameters over the last dimension.
+fn plain_norm(x: &Tensor, width: i64, eps: f64) -> Result<Tensor> {
+    Ok(x.f_layer_norm([width], None::<&Tensor>, None::<&Tensor>, eps, false)?)
+}
+
+/// `x·(1 + scale) + shift` with per-sample `scale, shift: [B, w]` broadcast over the tokens.
+fn modulate(x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
+    Ok(x.f_mul(&scale.f_unsqueeze(1)?.f_add_scalar(1.0)?)?
+        .f_add(&shift.f_unsqueeze(1)?)?)
+}
+
+fn shape_of(t: &Tensor) -> String {
+    format!("{:?}", t.size())
+}
+
+/// diffusers' `Attention` as used by GR00T: biased q/k/v, `to_out.0` with bias.
+#[derive(Debug)]
+struct Attention {
+    to_q: Linear,
+    to_k: Linear,
+    to_v: Linear,
+    to_out: Linear,
+    heads: i64,
+    head_dim: i64,
+}
+
+impl Attention {
+    fn new(p: Path, width: i64, kv_dim: i64, heads: i64, head_dim: i64) -> Result<Self> {
+        Ok(Self {
+            to_q: linear(&p / "to_q", width, width)?,
+            to_k: linear(&p / "to_k", kv_dim, width)?,
+            to_v: linear(&p / "to_v", kv_dim, width)?,
+            to_out: linear(&p / "to_out" / "0", width, width)?,
+            heads,
+            head_dim,
+        })
+    }
+
+    /// `[B, L, w] -> [B, heads, L, head_dim]`
+    fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
+        let s = x.size();
+        Ok(x.f_view([s[0], s[1], self.heads, self.head_dim])?
+            .f_transpose(1, 2)?)
+    }
+
+    /// Keys and values of `source: [B, S, kv_dim]`, split into heads.
+    fn keys_values(&self, source: &Tensor) -> Result<(Tensor, Tensor)> {
+        Ok((
+            self.split_heads(&self.to_k.forward(source)?)?,
+            self.split_heads(&self.to_v.forward(source)?)?,
+        ))
+    }
+
+    fn forward(&self, x: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+        let s = x.size();
+        let q = self.split_heads(&self.to_q.forward(x)?)?;
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        let out = attend(&q, k, v, mask, scale)?
+            .f_transpose(1, 2)?
+            .f_reshape([s[0], s[1], self.heads * self.head_dim])?;
+        Ok(self.to_out.forward(&out)?)
+    }
+}
+
+/// Where a cross-attending block takes its keys/values from.
+enum Keys<'a> {
+    /// Precomputed once per chunk.
+    Cached(&'a DitContext),
+    /// Recomputed from H_vlm in every block (the reference's way).
+    Raw {
+        h_vlm: &'a Tensor,
+        mask: Option<&'a Tensor>,
+    },
+}
+
+#[derive(Debug)]
+struct Block {
+    /// AdaLayerNorm's `linear` (w → 2w: scale, shift).
+    norm1: Linear,
+    attn1: Attention,
+    norm3: LayerNorm,
+    ff_in: Linear,
+    ff_out: Linear,
+    /// Index among the cross-attending blocks, `None` for a self-attending block.
+    cross: Option<usize>,
+    width: i64,
+}
+
+impl Block {
+    fn new(p: Path, cfg: &DitConfig, vlm_dim: i64, cross: Option<usize>) -> Result<Self> {
+        let w = cfg.width();
+        let kv_dim = if cross.is_some() { vlm_dim } else { w };
+        Ok(Self {
+            norm1: linear(&p / "norm1" / "linear", w, 2 * w)?,
+            attn1: Attention::new(&p / "attn1", w, kv_dim, cfg.heads, cfg.head_dim)?,
+            norm3: LayerNorm::new(&p / "norm3", w, FF_NORM_EPS)?,
+            ff_in: linear(&p / "ff" / "net" / "0" / "proj", w, 4 * w)?,
+            ff_out: linear(&p / "ff" / "net" / "2", 4 * w, w)?,
+            cross,
+            width: w,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, temb_act: &Tensor, keys: &Keys) -> Result<Tensor> {
+        let emb = self.norm1.forward(temb_act)?.f_chunk(2, 1)?;
+        let h = modulate(&plain_norm(x, self.width, ADA_NORM_EPS)?, &emb[0], &emb[1])?;
+        let attn = match (self.cross, keys) {
+            (None, _) => {
+                let (k, v) = self.attn1.keys_values(&h)?;
+                self.attn1.forward(&h, &k, &v, None)?
+            }
+            (Some(i), Keys::Cached(ctx)) => {
+                let (k, v) = &ctx.kv[i];
+                self.attn1.forward(&h, k, v, ctx.mask.as_ref())?
+            }
+            (Some(_), Keys::Raw { h_vlm, mask }) => {
+                let (k, v) = self.attn1.keys_values(h_vlm)?;
+                self.attn1.forward(&h, &k, &v, *mask)?
+            }
+        };
+        let x = x.f_add(&attn)?;
+        let ff = self.ff_out.forward(
+            &Activation::GeluTanh.forward(&self.ff_in.forward(&self.norm3.forward(&x)?)?)?,
+        )?;
+        Ok(x.f_add(&ff)?)
+    }
+}
+
+/// Cross-attention keys/values of H_vlm for every cross-attending block, computed once per chunk.
+#[derive(Debug)]
+pub struct DitContext {
+    /// Per cross block: `(K, V)`, each `[B, heads, S, head_dim]`.
+    kv: Vec<(Tensor, Tensor)>,
+    /// Boolean `[B, 1, 1, S]` (true = real token), `None` when nothing is padded.
+    mask: Option<Tensor>,
+    batch: i64,
+    len: i64,
+}
+
+impl DitContext {
+    /// The batch tiled `r` times (`[ctx; ctx; ...]`, sample `j·B + i` is sample `i`), for repeated
+    /// noise draws on one VLM forward. Autograd flows back to the original.
+    pub fn repeat(&self, r: i64) -> Result<DitContext> {
+        if r < 1 {
+            return Err(PolicyError::input(format!(
+                "context repeat count must be at least 1, got {r}"
+            )));
+        }
+        let tile = |t: &Tensor| t.f_repeat([r, 1, 1, 1]);
+        let kv = self
+            .kv
+            .iter()
+            .map(|(k, v)| Ok((tile(k)?, tile(v)?)))
+            .collect::<Result<Vec<_>>>()?;
+        let mask = self.mask.as_ref().map(tile).transpose()?;
+        Ok(DitContext {
+            kv,
+            mask,
+            batch: self.batch * r,
+            len: self.len,
+        })
+    }
+
+    pub fn batch(&self) -> i64 {
+        self.batch
+    }
+
+    /// Number of VLM tokens S (padding included).
+    pub fn len(&self) -> i64 {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+}
+
+/// GR00T's flow-matching DiT action head (see the module docs).
+#[derive(Debug)]
+pub struct ActionHead {
+    cfg: DitConfig,
+    vlm_dim: i64,
+    action_dim: i64,
+    state_dim: Option<i64>,
+    time_linear_1: Linear,
+    time_linear_2: Linear,
+    blocks: Vec<Block>,
+    proj_out_1: Linear,
+    proj_out_2: Linear,
+    enc_layer1: Linear,
+    enc_layer2: Linear,
+    enc_layer3: Linear,
+    state_encoder: Option<(Linear, Linear)>,
+    dec_layer1: Linear,
+    dec_layer2: Linear,
+    /// `[future_tokens, w]`, absent when the config asks for none.
+    future_tokens: Option<Tensor>,
+    /// `[max_horizon, w]`
+    position_embedding: Tensor,
+}
+
+impl ActionHead {
+    pub fn new(
+        p: Path,
+        cfg: &DitConfig,
+        vlm_dim: i64,
+        action_dim: i64,
+        state_dim: Option<i64>,
+    ) -> Result<Self> {
+        cfg.validate()?;
+        if vlm_dim < 1 {
+            return Err(PolicyError::config(
+                "vlm_dim",
+                format!("must be positive, got {vlm_dim}"),
+            ));
+        }
+        if action_dim < 1 {
+            return Err(PolicyError::config(
+                "action_dim",
+                format!("must be positive, got {action_dim}"),
+            ));
+        }
+        if let Some(d) = state_dim.filter(|&d| d < 1) {
+            return Err(PolicyError::config(
+                "state_dim",
+                format!("must be positive when given, got {d}"),
+            ));
+        }
+        let w = cfg.width();
+        let model = &p / "model";
+        let time = &model / "timestep_encoder" / "timestep_embedder";
+        let mut blocks = Vec::with_capacity(cfg.layers as usize);
+        let mut n_cross = 0;
+        for i in 0..cfg.layers {
+            let cross = (i % 2 == 0).then(|| {
+                n_cross += 1;
+                n_cross - 1
+            });
+            let bp = &model / "transformer_blocks" / i.to_string();
+            blocks.push(Block::new(bp, cfg, vlm_dim, cross)?);
+        }
+        let enc = &p / "action_encoder";
+        let state_encoder = match state_dim {
+            Some(d) => {
+                let sp = &p / "state_encoder";
+                Some((
+                    linear(&sp / "layer1", d, cfg.state_hidden)?,
+                    linear(&sp / "layer2", cfg.state_hidden, w)?,
+                ))
+            }
+            None => None,
+        };
+        let dec = &p / "action_decoder";
+        let future_tokens = if cfg.future_tokens > 0 {
+            Some((&p / "future_tokens").f_var("weight", &[cfg.future_tokens, w], weight_init())?)
+        } else {
+            None
+        };
+        let position_embedding =
+            (&p / "position_embedding").f_var("weight", &[cfg.max_horizon, w], weight_init())?;
+        let proj_out_2 = linear(&model / "proj_out_2", w, cfg.output_dim)?;
+        Ok(Self {
+            cfg: cfg.clone(),
+            vlm_dim,
+            action_dim,
+            state_dim,
+            time_linear_1: linear(&time / "linear_1", TIME_PROJ_DIM, w)?,
+            time_linear_2: linear(&time / "linear_2", w, w)?,
+            blocks,
+            proj_out_1: linear(&model / "proj_out_1", w, 2 * w)?,
+            proj_out_2,
+            enc_layer1: linear(&enc / "layer1", action_dim, w)?,
+            enc_layer2: linear(&enc / "layer2", 2 * w, w)?,
+            enc_layer3: linear(&enc / "layer3", w, w)?,
+            state_encoder,
+            dec_layer1: linear(&dec / "layer1", cfg.output_dim, cfg.decoder_hidden)?,
+            dec_layer2: linear(&dec / "layer2", cfg.decoder_hidden, action_dim)?,
+            future_tokens,
+            position_embedding,
+        })
+    }
+
+    pub fn action_dim(&self) -> i64 {
+        self.action_dim
+    }
+
+    pub fn state_dim(&self) -> Option<i64> {
+        self.state_dim
+    }
+
+    pub fn vlm_dim(&self) -> i64 {
+        self.vlm_dim
+    }
+
+    pub fn config(&self) -> &DitConfig {
+        &self.cfg
+    }
+
+    /// Device of the parameters (read live, so a moved VarStore is followed).
+    pub fn device(&self) -> Device {
+        self.proj_out_2.weight.device()
+    }
+
+    /// Kind of the parameters (read live, so `VarStore::bfloat16` is followed); inputs are cast
+    /// to it and outputs come in it.
+    pub fn kind(&self) -> Kind {
+        self.proj_out_2.weight.f_kind().unwrap_or(Kind::Float)
+    }
+
+    /// Checks H_vlm `[B, S, vlm_dim]` and its mask `[B, S]`; returns them on the head's
+    /// device/kind, the mask as boolean `[B, 1, 1, S]`.
+    fn prepare_vlm(
+        &self,
+        h_vlm: &Tensor,
+        mask: Option<&Tensor>,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let s = h_vlm.size();
+        if s.len() != 3 || s[2] != self.vlm_dim || s[1] < 1 || s[0] < 1 {
+            return Err(PolicyError::input(format!(
+                "VLM features have shape {s:?}, expected [B, S, {}] with B, S ≥ 1",
+                self.vlm_dim
+            )));
+        }
+        if !h_vlm.f_is_floating_point()? {
+            return Err(PolicyError::input(format!(
+                "VLM features must be floating point, got {:?}",
+                h_vlm.f_kind()?
+            )));
+        }
+        let h = h_vlm.f_to_device(self.device())?.f_to_kind(self.kind())?;
+        let mask = match mask {
+            None => None,
+            Some(m) => {
+                if m.size() != [s[0], s[1]] {
+                    return Err(PolicyError::input(format!(
+                        "VLM attention mask has shape {}, expected [{}, {}]",
+                        shape_of(m),
+                        s[0],
+                        s[1]
+                    )));
+                }
+                let valid = m.f_to_device(self.device())?.f_ne(0)?;
+                // A sample with no real token would softmax over nothing (NaN).
+                let empty = valid
+                    .f_any_dim(1, false)?
+                    .f_logical_not()?
+                    .f_nonzero()?
+                    .f_view([-1])?;
+                if empty.size()[0] > 0 {
+                    return Err(PolicyError::input(format!(
+                        "VLM attention mask has no real token in sample {}",
+                        empty.f_int64_value(&[0])?
+                    )));
+                }
+                Some(valid.f_view([s[0], 1, 1, s[1]])?)
+            }
+        };
+        Ok((h, mask))
+    }
+
+    /// Runs every cross block's `to_k`/`to_v` on H_vlm `[B, S, vlm_dim]` once; `mask: [B, S]`,
+    /// nonzero = real token.
+    pub fn context(&self, h_vlm: &Tensor, mask: Option<&Tensor>) -> Result<DitContext> {
+        let (h, mask) = self.prepare_vlm(h_vlm, mask)?;
+        let kv = self
+            .blocks
+            .iter()
+            .filter(|b| b.cross.is_some())
+            .map(|b| b.attn1.keys_values(&h))
+            .collect::<Result<Vec<_>>>()?;
+        let s = h.size();
+        Ok(DitContext {
+            kv,
+            mask,
+            batch: s[0],
+            len: s[1],
+        })
+    }
+
+    /// Predicted velocity `[B, H, action_dim]` for noisy actions `[B, H, action_dim]`, times
+    /// `t: [B]` in [0, 1] and `state: [B, state_dim]` (given iff the head has a state encoder).
+    pub fn velocity(
+        &self,
+        ctx: &DitContext,
+        noisy: &Tensor,
+        t: &Tensor,
+        state: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        if ctx.kv.len() != self.blocks.iter().filter(|b| b.cross.is_some()).count() {
+            return Err(PolicyError::input(
+                "DiT context was built by a head with a different number of cross blocks",
+            ));
+        }
+        self.forward(ctx.batch, noisy, t, state, Keys::Cached(ctx))
+    }
+
+    /// Same as [`Self::velocity`], recomputing the keys/values from H_vlm inside every cross
+    /// block (the reference's way; used to test the cache).
+    pub fn velocity_uncached(
+        &self,
+        h_vlm: &Tensor,
+        mask: Option<&Tensor>,
+        noisy: &Tensor,
+        t: &Tensor,
+        state: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let (h, mask) = self.prepare_vlm(h_vlm, mask)?;
+        let batch = h.size()[0];
+        let keys = Keys::Raw {
+            h_vlm: &h,
+            mask: mask.as_ref(),
+        };
+        self.forward(batch, noisy, t, state, keys)
+    }
+
+    /// Validates `noisy`, `t` and `state` against the head and a context of `batch` samples.
+    fn check_inputs(
+        &self,
+        batch: i64,
+        noisy: &Tensor,
+        t: &Tensor,
+        state: Option<&Tensor>,
+    ) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+        let s = noisy.size();
+        if s.len() != 3 {
+            return Err(PolicyError::input(format!(
+                "noisy actions have shape {s:?}, expected [B, horizon, action_dim]"
+            )));
+        }
+        if s[2] != self.action_dim {
+            return Err(PolicyError::input(format!(
+                "action dim mismatch: noisy actions have shape {s:?}, the head's action_dim is {}",
+                self.action_dim
+            )));
+        }
+        if s[0] != batch {
+            return Err(PolicyError::input(format!(
+                "batch mismatch: noisy actions have shape {s:?}, the VLM context has batch {batch}"
+            )));
+        }
+        if s[1] < 1 || s[1] > self.cfg.max_horizon {
+            return Err(PolicyError::input(format!(
+                "horizon {} out of range: must be in 1..={} (max_horizon)",
+                s[1], self.cfg.max_horizon
+            )));
+        }
+        if t.size() != [batch] {
+            return Err(PolicyError::input(format!(
+                "time has shape {}, expected [{batch}]",
+                shape_of(t)
+            )));
+        }
+        let t = t.f_to_device(self.device())?.f_to_kind(Kind::Float)?;
+        let (lo, hi) = (
+            t.f_min()?.f_double_value(&[])?,
+            t.f_max()?.f_double_value(&[])?,
+        );
+        if !(lo >= 0.0 && hi <= 1.0) {
+            return Err(PolicyError::input(format!(
+                "time must lie in [0, 1], got values in [{lo}, {hi}]"
+            )));
+        }
+        let state = match (self.state_dim, state) {
+            (Some(d), Some(x)) => {
+                if x.size() != [batch, d] {
+                    return Err(PolicyError::input(format!(
+                        "state has shape {}, expected [{batch}, {d}] (state_dim {d})",
+                        shape_of(x)
+                    )));
+                }
+                Some(x.f_to_device(self.device())?.f_to_kind(self.kind())?)
+            }
+            (Some(d), None) => {
+                return Err(PolicyError::input(format!(
+                    "missing state: the head has a state encoder (state_dim {d})"
+                )))
+            }
+            (None, Some(x)) => {
+                return Err(PolicyError::input(format!(
+                    "unexpected state of shape {}: the head was built without a state encoder",
+                    shape_of(x)
+                )))
+            }
+            (None, None) => None,
+        };
+        let noisy = noisy.f_to_device(self.device())?.f_to_kind(self.kind())?;
+        Ok((noisy, t, state))
+    }
+
+    fn forward(
+        &self,
+        batch: i64,
+        noisy: &Tensor,
+        t: &Tensor,
+        state: Option<&Tensor>,
+        keys: Keys,
+    ) -> Result<Tensor> {
+        let (noisy, t, state) = self.check_inputs(batch, noisy, t, state)?;
+        let w = self.cfg.width();
+        let horizon = noisy.size()[1];
+        // GR00T embeds the bucket index floor(t·1000), not t itself.
+        let bucket = t.f_mul_scalar(TIME_BUCKETS)?.f_floor()?;
+
+        let temb = self.time_linear_2.forward(
+            &self
+                .time_linear_1
+                .forward(&sinusoidal(&bucket, TIME_PROJ_DIM)?.f_to_kind(self.kind())?)?
+                .f_silu()?,
+        )?;
+        // Every consumer of temb (AdaLN, output modulation) takes SiLU(temb).
+        let temb_act = temb.f_silu()?;
+
+        let tau = sinusoidal(&bucket, w)?
+            .f_to_kind(self.kind())?
+            .f_unsqueeze(1)?
+            .f_expand([batch, horizon, w], false)?;
+        let a_emb = self.enc_layer1.forward(&noisy)?;
+        let actions = self.enc_layer3.forward(
+            &self
+                .enc_layer2
+                .forward(&Tensor::f_cat(&[a_emb, tau], -1)?)?
+                .f_silu()?,
+        )?;
+        let actions = actions.f_add(
+            &self
+                .position_embedding
+                .f_narrow(0, 0, horizon)?
+                .f_unsqueeze(0)?,
+        )?;
+
+        let mut tokens = Vec::with_capacity(3);
+        if let (Some((l1, l2)), Some(s)) = (&self.state_encoder, &state) {
+            tokens.push(l2.forward(&l1.forward(s)?.f_relu()?)?.f_unsqueeze(1)?);
+        }
+        if let Some(f) = &self.future_tokens {
+            tokens.push(
+                f.f_unsqueeze(0)?
+                    .f_expand([batch, self.cfg.future_tokens, w], false)?,
+            );
+        }
+        tokens.push(actions);
+        let mut x = Tensor::f_cat(&tokens, 1)?;
+
+        for block in &self.blocks {
+            x = block.forward(&x, &temb_act, &keys)?;
+        }
+
+        let out = self.proj_out_1.forward(&temb_act)?.f_chunk(2, 1)?;
+        let (shift, scale) = (&out[0], &out[1]);
+        let x = modulate(&plain_norm(&x, w, OUT_NORM_EPS)?, scale, shift)?;
+        let len = x.size()[1];
+        // Only the action tokens are decoded; slicing first saves the decoder the rest.
+        let x = self
+            .proj_out_2
+            .forward(&x.f_narrow(1, len - horizon, horizon)?)?;
+        Ok(self
+            .dec_layer2
+            .forward(&self.dec_layer1.forward(&x)?.f_relu()?)?)
+    }
+}

@@ -1,0 +1,113 @@
+//! Linguistic chain of thought (paper §3.3): P_lin maps H_lin (N × d_vlm) to the frozen
+//! auxiliary LM's width; P_lin(H_lin) is prepended as prefix embeddings to the embedded CoT text
+//! y_1..y_T, and L_lin = −(1/T) Σ log p(y_i | prefix, y_<i) over real CoT tokens. The LM's
+//! weights are frozen, but the gradient flows through it into P_lin and the VLM.
+
+use crate::{PolicyError, Result};
+use models::nn::Linear;
+use models::qwen3::Qwen3Lm;
+use tch::nn::{Path, VarStore};
+use tch::{Device, Kind, Reduction, Tensor};
+
+/// The frozen auxiliary decoder (Qwen3-0.6B in the paper), in its own VarStore so it is never in
+/// the policy's optimizer or checkpoint.
+pub struct AuxDecoder {
+    pub vs: VarStore,
+    pub lm: Qwen3Lm,
+}
+
+impl AuxDecoder {
+    /// Loads a Hugging Face Qwen3 checkpoint directory, frozen.
+    pub fn from_pretrained(dir: &std::path::Path, device: Device, kind: Kind) -> Result<Self> {
+        let (mut vs, lm) = Qwen3Lm::from_pretrained(dir, device, kind)?;
+        vs.freeze();
+        Ok(Self { vs, lm })
+    }
+
+    /// Wraps an already-built LM, freezing its variables.
+    pub fn frozen(mut vs: VarStore, lm: Qwen3Lm) -> Self {
+        vs.freeze();
+        Self { vs, lm }
+    }
+
+    pub fn width(&self) -> i64 {
+        self.lm.config().hidden_size
+    }
+}
+
+/// P_lin: d_vlm → d_aux.
+#[derive(Debug)]
+pub struct LinguisticCotHead {
+    p_lin: Linear,
+}
+
+impl LinguisticCotHead {
+    pub fn new(p: Path, vlm_dim: i64, aux_dim: i64) -> Result<Self> {
+        Ok(Self {
+            p_lin: Linear::new(&p / "p_lin", vlm_dim, aux_dim, true)?,
+        })
+    }
+
+    /// The prefix P_lin(H_lin) `[B, N, d_aux]`.
+    pub fn prefix(&self, h_lin: &Tensor) -> Result<Tensor> {
+        Ok(self.p_lin.forward(h_lin)?)
+    }
+
+    /// L_lin for CoT ids `[B, T]` with mask `[B, T]` (1 = real token; a row of zeros = a frame
+    /// without CoT, which contributes nothing). Returns 0 (with a graph) when no row has CoT.
+    pub fn loss(
+        &self,
+        h_lin: &Tensor,
+        aux: &AuxDecoder,
+        cot_ids: &Tensor,
+        cot_mask: &Tensor,
+    ) -> Result<Tensor> {
+        let prefix = self.prefix(h_lin)?;
+        let (b, n) = (prefix.size()[0], prefix.size()[1]);
+        let t = cot_ids.size()[1];
+        if cot_ids.size()[0] != b || cot_mask.size() != cot_ids.size() {
+            return Err(PolicyError::input(format!(
+                "CoT ids {:?} / mask {:?} do not match a batch of {b}",
+                cot_ids.size(),
+                cot_mask.size()
+            )));
+        }
+        if t == 0 {
+            return Ok(prefix.f_sum(Kind::Float)?.f_mul_scalar(0.0)?);
+        }
+        let tokens = aux.lm.embed(cot_ids)?.f_to_kind(prefix.kind())?;
+        let embeds = Tensor::f_cat(&[&prefix, &tokens], 1)?;
+        let ones = Tensor::f_ones([b, n], (Kind::Int64, prefix.device()))?;
+        let mask = Tensor::f_cat(&[&ones, &cot_mask.f_to_kind(Kind::Int64)?], 1)?;
+        let hidden = aux.lm.forward_embeds(&embeds, Some(&mask), None)?;
+        // position n-1+i predicts y_i
+        let logits = aux.lm.logits(&hidden.f_narrow(1, n - 1, t)?)?;
+        let v = logits.size()[2];
+        let ce = logits
+            .f_reshape([b * t, v])?
+            .f_to_kind(Kind::Float)?
+            .f_cross_entropy_loss::<Tensor>(
+                &cot_ids.f_reshape([b * t])?,
+                None,
+                Reduction::None,
+                -100,
+                0.0,
+            )?;
+        let weight = cot_mask.f_reshape([b * t])?.f_to_kind(Kind::Float)?;
+        let count = weight.f_sum(Kind::Float)?.f_clamp_min(1.0)?;
+        Ok(ce.f_mul(&weight)?.f_sum(Kind::Float)?.f_div(&count)?)
+    }
+
+    /// Greedy decoding of the latent CoT from the prefix of one sample (`h_lin` `[1, N, d]`).
+    pub fn decode(
+        &self,
+        h_lin: &Tensor,
+        aux: &AuxDecoder,
+        max_tokens: usize,
+        eos: Option<i64>,
+    ) -> Result<Vec<i64>> {
+        let _guard = tch::no_grad_guard();
+        let prefix = self.prefix(h_lin)?;
+        Ok(aux.lm.generate_greedy(&prefix, max_tokens, eos)?)
+    }
+}

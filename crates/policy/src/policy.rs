@@ -1,0 +1,433 @@
+//! DualCoT-VLA: one VLM forward over `[V_obs, Q_vis, L_instr, Q_lin]` (sequence.rs) gives
+//! H_vlm, H_vis = H[Q_vis], H_lin = H[Q_lin]; the loss is
+//! `λ_vis·L_vis + λ_lin·L_lin + λ_act·L_act` (paper Eq. 7); inference is one VLM forward and
+//! K Euler steps of the DiT.
+//!
+//! Variables live in one VarStore under three optimizer groups: `vlm.*` (group 0), `cot.*`
+//! (query tokens and projectors, group 1), `action_head.*` (group 2). The teacher and the aux
+//! LM are outside it: they are never trained and never saved with the policy.
+
+use crate::action_head::{ActionHead, DitContext};
+use crate::config::PolicyConfig;
+use crate::flow_matching::{flow_matching_loss, sample_actions};
+use crate::linguistic_cot::{AuxDecoder, LinguisticCotHead};
+use crate::sequence::{collate, gather_rows, layout, PromptTokens, SequenceBatch};
+use crate::visual_cot::VisualCotHead;
+use crate::{PolicyError, Result};
+use models::qwen3_vl::{GridThw, Qwen3Vl, Qwen3VlConfig, VisionOutput, VlInputs};
+use std::path::Path;
+use tch::nn::{Init, VarStore};
+use tch::{Device, Kind, Tensor};
+
+pub const GROUP_VLM: usize = 0;
+pub const GROUP_COT: usize = 1;
+pub const GROUP_HEAD: usize = 2;
+
+/// One preprocessed image of an observation.
+#[derive(Debug)]
+pub struct ImageInput {
+    /// `[t·h·w, C·T·P·P]` as the Qwen3-VL processor makes it.
+    pub pixel_values: Tensor,
+    pub grid: GridThw,
+}
+
+/// What the policy sees at one step.
+#[derive(Debug)]
+pub struct Observation {
+    pub images: Vec<ImageInput>,
+    /// Instruction text tokenised with the VLM's tokenizer.
+    pub instruction_ids: Vec<i64>,
+    /// `[state_dim]` (normalised), when the policy uses state.
+    pub state: Option<Tensor>,
+}
+
+/// Training targets of a batch.
+#[derive(Debug)]
+pub struct Targets {
+    /// `[B, H, A]` normalised action chunk.
+    pub actions: Tensor,
+    /// `[B, H]`: 1 where the chunk is inside the episode.
+    pub action_mask: Tensor,
+    /// `[B, T]` CoT ids in the aux LM's vocabulary and `[B, T]` mask (a zero row = no CoT).
+    pub cot_ids: Tensor,
+    pub cot_mask: Tensor,
+    /// `[B, P, d_t]` teacher features (from the teacher or its cache).
+    pub teacher_features: Option<Tensor>,
+}
+
+/// The loss terms of one batch; `total` carries the graph.
+#[derive(Debug)]
+pub struct Losses {
+    pub total: Tensor,
+    pub action: f64,
+    pub visual: Option<f64>,
+    pub linguistic: Option<f64>,
+}
+
+/// The result of the single VLM forward.
+pub struct Encoded {
+    /// `[B, L, d]` final-layer hidden states of every position, and `[B, L]` mask.
+    pub h_vlm: Tensor,
+    pub mask: Tensor,
+    /// `[B, M, d]` / `[B, N, d]`, when the stream is on.
+    pub h_vis: Option<Tensor>,
+    pub h_lin: Option<Tensor>,
+    pub sequence: SequenceBatch,
+}
+
+pub struct DualCotPolicy {
+    pub vs: VarStore,
+    pub vlm: Qwen3Vl,
+    /// Q_vis `[M, d]`, Q_lin `[N, d]`.
+    q_vis: Option<Tensor>,
+    q_lin: Option<Tensor>,
+    visual_cot: Option<VisualCotHead>,
+    linguistic_cot: Option<LinguisticCotHead>,
+    head: ActionHead,
+    pub config: PolicyConfig,
+    pub tokens: PromptTokens,
+    device: Device,
+}
+
+impl DualCotPolicy {
+    /// A policy with freshly initialised weights (seed with `tch::manual_seed` first); load a
+    /// VLM checkpoint into it with [`Self::load_vlm`].
+    pub fn new(
+        vlm_config: &Qwen3VlConfig,
+        tokens: PromptTokens,
+        config: PolicyConfig,
+        device: Device,
+    ) -> Result<Self> {
+        config.validate()?;
+        let vs = VarStore::new(device);
+        let d = vlm_config.text_config.hidden_size;
+        let vlm = Qwen3Vl::new(vs.root().set_group(GROUP_VLM) / "vlm", vlm_config)?;
+        let cot = vs.root().set_group(GROUP_COT) / "cot";
+        let query_init = Init::Randn {
+            mean: 0.,
+            stdev: 0.02,
+        };
+        let (m, n) = config.query_counts();
+        let q_vis = if m > 0 {
+            Some(cot.f_var("q_vis", &[m as i64, d], query_init)?)
+        } else {
+            None
+        };
+        let q_lin = if n > 0 {
+            Some(cot.f_var("q_lin", &[n as i64, d], query_init)?)
+        } else {
+            None
+        };
+        let visual_cot = if config.cot.visual() {
+            Some(VisualCotHead::new(
+                &cot / "visual",
+                d,
+                config.teacher_patches,
+                config.teacher_dim,
+                config.visual_cot_heads,
+            )?)
+        } else {
+            None
+        };
+        let linguistic_cot = if config.cot.linguistic() {
+            Some(LinguisticCotHead::new(
+                &cot / "linguistic",
+                d,
+                config.aux_dim,
+            )?)
+        } else {
+            None
+        };
+        let head = ActionHead::new(
+            vs.root().set_group(GROUP_HEAD) / "action_head",
+            &config.dit,
+            d,
+            config.action_dim,
+            config.state_dim,
+        )?;
+        let policy = Self {
+            vs,
+            vlm,
+            q_vis,
+            q_lin,
+            visual_cot,
+            linguistic_cot,
+            head,
+            config,
+            tokens,
+            device,
+        };
+        policy.apply_freezing();
+        Ok(policy)
+    }
+
+    /// Copies a Hugging Face Qwen3-VL checkpoint into the VLM part.
+    pub fn load_vlm(&self, dir: &Path) -> Result<()> {
+        Qwen3Vl::load_weights(&self.vs, "vlm.", dir)?;
+        Ok(())
+    }
+
+    /// Frozen parts (the vision tower when configured) keep no gradient, so no optimizer step
+    /// can move them.
+    fn apply_freezing(&self) {
+        if self.config.freeze_vision_tower {
+            for (name, t) in self.vs.variables() {
+                if name.starts_with("vlm.model.visual.") {
+                    let _ = t.set_requires_grad(false);
+                }
+            }
+        }
+    }
+
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    pub fn action_head(&self) -> &ActionHead {
+        &self.head
+    }
+
+    /// The one VLM forward of a batch of observations.
+    pub fn encode(&self, obs: &[Observation]) -> Result<Encoded> {
+        let (m, n) = self.config.query_counts();
+        let layouts = obs
+            .iter()
+            .map(|o| {
+                let counts: Vec<i64> = o
+                    .images
+                    .iter()
+                    .map(|i| self.vlm.visual.merged_tokens(i.grid))
+                    .collect();
+                layout(&self.tokens, &counts, &o.instruction_ids, m, n)
+            })
+            .collect();
+        let sequence = collate(layouts, self.tokens.placeholder, self.device)?;
+        let embeds = self.vlm.embed_tokens(&sequence.input_ids)?;
+        let embeds = self.splice_queries(&embeds, &sequence.query_mask, obs.len() as i64)?;
+        let (vision, grids) = self.encode_images(obs)?;
+        let image_mask = sequence.input_ids.f_eq(self.vlm.config.image_token_id)?;
+        let (positions, _) =
+            self.vlm
+                .position_ids(&sequence.input_ids, Some(&sequence.attention_mask), &grids)?;
+        let h_vlm = self.vlm.forward_embeds(
+            &embeds,
+            vision.as_ref().map(|v| (&image_mask, v)),
+            &positions,
+            Some(&sequence.attention_mask),
+            None,
+        )?;
+        let h_vis = if m > 0 {
+            Some(gather_rows(&h_vlm, &sequence.q_vis_index)?)
+        } else {
+            None
+        };
+        let h_lin = if n > 0 {
+            Some(gather_rows(&h_vlm, &sequence.q_lin_index)?)
+        } else {
+            None
+        };
+        Ok(Encoded {
+            mask: sequence.attention_mask.shallow_clone(),
+            h_vlm,
+            h_vis,
+            h_lin,
+            sequence,
+        })
+    }
+
+    /// Replaces the embeddings of the query slots by Q_vis then Q_lin, for every row.
+    fn splice_queries(&self, embeds: &Tensor, query_mask: &Tensor, batch: i64) -> Result<Tensor> {
+        let queries: Vec<&Tensor> = self.q_vis.iter().chain(self.q_lin.iter()).collect();
+        if queries.is_empty() {
+            return Ok(embeds.shallow_clone());
+        }
+        let per_row = Tensor::f_cat(&queries, 0)?.f_to_kind(embeds.kind())?;
+        let rows = per_row.f_repeat([batch, 1])?;
+        let mask = query_mask.f_unsqueeze(-1)?.f_expand_as(embeds)?;
+        Ok(embeds.f_masked_scatter(&mask, &rows)?)
+    }
+
+    fn encode_images(&self, obs: &[Observation]) -> Result<(Option<VisionOutput>, Vec<GridThw>)> {
+        let images: Vec<&ImageInput> = obs.iter().flat_map(|o| &o.images).collect();
+        if images.is_empty() {
+            return Ok((None, vec![]));
+        }
+        let grids: Vec<GridThw> = images.iter().map(|i| i.grid).collect();
+        let pixels: Vec<Tensor> = images
+            .iter()
+            .map(|i| i.pixel_values.f_to_device(self.device))
+            .collect::<std::result::Result<_, _>>()?;
+        let pixels = Tensor::f_cat(&pixels, 0)?;
+        Ok((Some(self.vlm.visual.forward(&pixels, &grids)?), grids))
+    }
+
+    fn states(&self, obs: &[Observation]) -> Result<Option<Tensor>> {
+        let Some(dim) = self.config.state_dim else {
+            return Ok(None);
+        };
+        let rows = obs
+            .iter()
+            .map(|o| {
+                let s = o.state.as_ref().ok_or_else(|| {
+                    PolicyError::input("the policy uses state but an observation has none")
+                })?;
+                if s.size() != [dim] {
+                    return Err(PolicyError::input(format!(
+                        "state has shape {:?}, expected [{dim}]",
+                        s.size()
+                    )));
+                }
+                Ok(s.f_to_device(self.device)?.f_to_kind(Kind::Float)?)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Some(Tensor::f_stack(&rows, 0)?))
+    }
+
+    /// The joint training loss of a batch. `aux` is required when the linguistic stream is on,
+    /// teacher features when the visual stream is on.
+    pub fn loss(
+        &self,
+        obs: &[Observation],
+        targets: &Targets,
+        aux: Option<&AuxDecoder>,
+    ) -> Result<Losses> {
+        let enc = self.encode(obs)?;
+        let state = self.states(obs)?;
+        let ctx = self.head.context(&enc.h_vlm, Some(&enc.mask))?;
+        let l_act = flow_matching_loss(
+            &self.head,
+            &ctx,
+            &targets.actions.f_to_device(self.device)?,
+            &targets.action_mask.f_to_device(self.device)?,
+            state.as_ref(),
+            self.config.repeated_diffusion_steps,
+        )?;
+        let mut total = l_act.f_mul_scalar(self.config.lambda_act)?;
+        let mut visual = None;
+        if let (Some(head), Some(h_vis)) = (&self.visual_cot, &enc.h_vis) {
+            let features = targets.teacher_features.as_ref().ok_or_else(|| {
+                PolicyError::input("the visual CoT is on but the batch has no teacher features")
+            })?;
+            let l_vis = head.loss(h_vis, &features.f_to_device(self.device)?)?;
+            visual = Some(l_vis.double_value(&[]));
+            total = total.f_add(&l_vis.f_mul_scalar(self.config.lambda_vis)?)?;
+        }
+        let mut linguistic = None;
+        if let (Some(head), Some(h_lin)) = (&self.linguistic_cot, &enc.h_lin) {
+            let aux = aux.ok_or_else(|| {
+                PolicyError::input("the linguistic CoT is on but no aux LM was given")
+            })?;
+            let l_lin = head.loss(
+                h_lin,
+                aux,
+                &targets.cot_ids.f_to_device(self.device)?,
+                &targets.cot_mask.f_to_device(self.device)?,
+            )?;
+            linguistic = Some(l_lin.double_value(&[]));
+            total = total.f_add(&l_lin.f_mul_scalar(self.config.lambda_lin)?)?;
+        }
+        Ok(Losses {
+            action: l_act.double_value(&[]),
+            total,
+            visual,
+            linguistic,
+        })
+    }
+
+    /// Action chunks `[B, H, A]` (normalised) for a batch of observations: one VLM forward,
+    /// K/V of H_vlm computed once, K Euler steps.
+    pub fn predict(&self, obs: &[Observation]) -> Result<Tensor> {
+        let _guard = tch::no_grad_guard();
+        let enc = self.encode(obs)?;
+        let ctx = self.head.context(&enc.h_vlm, Some(&enc.mask))?;
+        self.sample(&ctx, obs)
+    }
+
+    fn sample(&self, ctx: &DitContext, obs: &[Observation]) -> Result<Tensor> {
+        let state = self.states(obs)?;
+        sample_actions(
+            &self.head,
+            ctx,
+            state.as_ref(),
+            self.config.horizon,
+            self.config.euler_steps,
+        )
+    }
+
+    /// Greedy decoding of the latent linguistic CoT of one observation through the aux LM.
+    pub fn decode_linguistic_cot(
+        &self,
+        obs: &Observation,
+        aux: &AuxDecoder,
+        max_tokens: usize,
+        eos: Option<i64>,
+    ) -> Result<Vec<i64>> {
+        let _guard = tch::no_grad_guard();
+        let head = self.linguistic_cot.as_ref().ok_or_else(|| {
+            PolicyError::input("this policy has no linguistic CoT (cot = none or visual)")
+        })?;
+        let enc = self.encode(std::slice::from_ref(obs))?;
+        let h_lin = enc
+            .h_lin
+            .ok_or_else(|| PolicyError::input("no linguistic queries in the sequence"))?;
+        head.decode(&h_lin, aux, max_tokens, eos)
+    }
+
+    /// The AR-CoT variant of Table 3 for one observation: the VLM first generates `cot_tokens`
+    /// tokens of reasoning with a KV cache (no query tokens), then the action head conditions on
+    /// the whole sequence. Returns the chunk `[1, H, A]` and the generated ids.
+    pub fn predict_ar_cot(
+        &self,
+        obs: &Observation,
+        cot_tokens: usize,
+    ) -> Result<(Tensor, Vec<i64>)> {
+        let _guard = tch::no_grad_guard();
+        let counts: Vec<i64> = obs
+            .images
+            .iter()
+            .map(|i| self.vlm.visual.merged_tokens(i.grid))
+            .collect();
+        let plain = layout(&self.tokens, &counts, &obs.instruction_ids, 0, 0);
+        let sequence = collate(vec![plain], self.tokens.placeholder, self.device)?;
+        let (vision_pixels, grids) = {
+            let pixels: Vec<Tensor> = obs
+                .images
+                .iter()
+                .map(|i| i.pixel_values.f_to_device(self.device))
+                .collect::<std::result::Result<_, _>>()?;
+            let grids: Vec<GridThw> = obs.images.iter().map(|i| i.grid).collect();
+            let pixels = if pixels.is_empty() {
+                None
+            } else {
+                Some(Tensor::f_cat(&pixels, 0)?)
+            };
+            (pixels, grids)
+        };
+        let inputs = VlInputs {
+            input_ids: sequence.input_ids,
+            attention_mask: None,
+            pixel_values: vision_pixels,
+            image_grid_thw: grids,
+        };
+        let generation = self.vlm.generate_with_hidden(&inputs, cot_tokens, None)?;
+        let hidden = generation
+            .hidden
+            .ok_or_else(|| PolicyError::input("generation returned no hidden states"))?;
+        let ctx = self.head.context(&hidden, None)?;
+        Ok((
+            self.sample(&ctx, std::slice::from_ref(obs))?,
+            generation.ids,
+        ))
+    }
+
+    /// Trainable variables by optimizer group, for parameter-group learning rates.
+    pub fn group_of(name: &str) -> usize {
+        if name.starts_with("vlm.") {
+            GROUP_VLM
+        } else if name.starts_with("cot.") {
+            GROUP_COT
+        } else {
+            GROUP_HEAD
+        }
+    }
+}
