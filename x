@@ -28,7 +28,19 @@ python_with_torch() {
   echo "$venv/bin/python"
 }
 
+# Video decoding/encoding (the data crate) runs the FFmpeg command-line tools.
+ensure_ffmpeg() {
+  command -v ffmpeg >/dev/null && command -v ffprobe >/dev/null && return
+  if [[ $(id -u) == 0 ]] && command -v apt-get >/dev/null; then
+    echo "x: installing ffmpeg (apt)" >&2
+    (apt-get install -y -q ffmpeg >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q ffmpeg >/dev/null; }) >&2
+  else
+    echo "x: ffmpeg/ffprobe not found; install FFmpeg (e.g. sudo apt-get install ffmpeg) for video datasets" >&2
+  fi
+}
+
 setup_env() {
+  ensure_ffmpeg
   local py
   py="$(python_with_torch)"
   local found

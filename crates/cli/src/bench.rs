@@ -15,6 +15,23 @@ pub enum Which {
     Vlm(VlmArgs),
     /// Policy inference latency: non-CoT, parallel CoT (both streams) and AR-CoT.
     Policy(PolicyArgs),
+    /// Video decode speed and loader throughput on a synthetic two-camera dataset.
+    Loader(LoaderArgs),
+}
+
+#[derive(clap::Args)]
+pub struct LoaderArgs {
+    #[arg(long, default_value_t = 224)]
+    size: u32,
+    #[arg(long, default_value_t = 8)]
+    episodes: usize,
+    #[arg(long, default_value_t = 50)]
+    frames: usize,
+    #[arg(long, default_value_t = 8)]
+    batch_size: usize,
+    /// Worker threads of the threaded run (the baseline decodes on one thread).
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
 }
 
 #[derive(clap::Args)]
@@ -70,6 +87,7 @@ pub fn run(which: Which) -> Result<()> {
     match which {
         Which::Vlm(args) => vlm(&args),
         Which::Policy(args) => policy_latency(&args),
+        Which::Loader(args) => loader_throughput(&args),
     }
 }
 
@@ -237,5 +255,77 @@ fn policy_latency(args: &PolicyArgs) -> Result<()> {
         median("parallel CoT") / median("non-CoT"),
         median("AR-CoT") / median("parallel CoT")
     );
+    Ok(())
+}
+
+/// Decoded frames per second of one video file, and samples per second of the loader with one
+/// thread vs `workers` threads, on a synthetic AV1 dataset written for the run.
+fn loader_throughput(args: &LoaderArgs) -> Result<()> {
+    use data::dataset::LeRobotDataset;
+    use data::loader::{for_each_batch, LoaderConfig};
+    use data::sample::{SampleReader, SampleSchema};
+    use std::time::Instant;
+    let root = std::env::temp_dir().join(format!("dualcot-bench-loader-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    let start = Instant::now();
+    data::synthetic::write(
+        &root,
+        args.episodes,
+        args.frames,
+        args.size,
+        Some(data::video::EncodeOptions::default()),
+    )?;
+    println!(
+        "wrote {} episodes x {} frames, two {}x{} AV1 cameras, in {:.1} s",
+        args.episodes,
+        args.frames,
+        args.size,
+        args.size,
+        start.elapsed().as_secs_f64()
+    );
+    let first = root.join(format!(
+        "videos/{}/chunk-000/file-000.mp4",
+        data::synthetic::CAMERAS[0]
+    ));
+    let start = Instant::now();
+    let frames = data::video::decode_all(&first)?;
+    let fps = frames.len() as f64 / start.elapsed().as_secs_f64();
+    println!(
+        "sequential decode: {} frames in one file at {fps:.0} frames/s",
+        frames.len()
+    );
+    let ds = LeRobotDataset::open(&root)?;
+    let schema = SampleSchema {
+        cameras: data::synthetic::CAMERAS
+            .iter()
+            .map(|c| (*c).to_owned())
+            .collect(),
+        horizon: 8,
+        ..Default::default()
+    };
+    let reader = SampleReader::new(&ds, schema)?;
+    let mut rates = Vec::new();
+    for workers in [0, args.workers] {
+        let cfg = LoaderConfig {
+            batch_size: args.batch_size,
+            workers,
+            seed: 1,
+            ..Default::default()
+        };
+        let start = Instant::now();
+        let mut samples = 0;
+        for_each_batch(&reader, &cfg, 0, |_, batch| {
+            samples += batch.len();
+            Ok(())
+        })?;
+        let rate = samples as f64 / start.elapsed().as_secs_f64();
+        println!(
+            "loader, {} worker thread(s): {samples} shuffled samples (2 cameras each) at {rate:.1} samples/s",
+            workers.max(1)
+        );
+        rates.push(rate);
+    }
+    println!("threaded / single-threaded = {:.2}x", rates[1] / rates[0]);
+    let _ = std::fs::remove_dir_all(&root);
     Ok(())
 }

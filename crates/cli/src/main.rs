@@ -2,6 +2,7 @@
 //! library crates.
 
 mod bench;
+mod data_cmd;
 mod vlm_forward;
 
 use anyhow::Result;
@@ -24,6 +25,11 @@ enum Command {
     Demo(DemoArgs),
     /// Run a Qwen3-VL checkpoint on one image + prompt and save the tensors.
     VlmForward(vlm_forward::Args),
+    /// LeRobot datasets.
+    Data {
+        #[command(subcommand)]
+        which: data_cmd::DataCommand,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -57,6 +63,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Demo(args) => demo(&args),
         Command::VlmForward(args) => vlm_forward::run(&args),
         Command::Bench { which } => bench::run(which),
+        Command::Data { which } => data_cmd::run(which),
     }
 }
 

@@ -1,0 +1,133 @@
+//! The training loader: an epoch order shuffled deterministically by seed, cut into batches,
+//! decoded by worker threads ahead of the trainer through a bounded queue, handed out in order.
+
+use crate::sample::{Sample, SampleReader};
+use crate::Result;
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc;
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoaderConfig {
+    pub batch_size: usize,
+    pub shuffle: bool,
+    pub seed: u64,
+    /// Decoding threads (0 = decode on the caller's thread).
+    pub workers: usize,
+    /// Batches decoded ahead of the consumer, at most.
+    pub prefetch: usize,
+    pub drop_last: bool,
+}
+
+impl Default for LoaderConfig {
+    fn default() -> Self {
+        Self {
+            batch_size: 8,
+            shuffle: true,
+            seed: 0,
+            workers: 2,
+            prefetch: 4,
+            drop_last: true,
+        }
+    }
+}
+
+/// The frame order of `epoch`: a Fisher–Yates shuffle driven by SplitMix64 seeded with
+/// `seed` and the epoch, so every run and every worker count sees the same order.
+pub fn epoch_order(len: usize, seed: u64, epoch: u64, shuffle: bool) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..len).collect();
+    if shuffle {
+        let mut state = seed ^ epoch.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let mut next = || {
+            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^ (z >> 31)
+        };
+        for i in (1..len).rev() {
+            let j = (next() % (i as u64 + 1)) as usize;
+            order.swap(i, j);
+        }
+    }
+    order
+}
+
+/// Batches of frame indices for one epoch.
+pub fn epoch_batches(len: usize, cfg: &LoaderConfig, epoch: u64) -> Vec<Vec<usize>> {
+    let order = epoch_order(len, cfg.seed, epoch, cfg.shuffle);
+    let size = cfg.batch_size.max(1);
+    order
+        .chunks(size)
+        .filter(|c| !cfg.drop_last || c.len() == size)
+        .map(<[usize]>::to_vec)
+        .collect()
+}
+
+/// Runs `consume` on every batch of one epoch, in order, while `cfg.workers` threads decode the
+/// following batches (at most `prefetch` ahead). Stops at the first error.
+pub fn for_each_batch(
+    reader: &SampleReader,
+    cfg: &LoaderConfig,
+    epoch: u64,
+    mut consume: impl FnMut(usize, Vec<Sample>) -> Result<()>,
+) -> Result<()> {
+    let batches = epoch_batches(reader.dataset.len(), cfg, epoch);
+    if cfg.workers == 0 {
+        for (i, b) in batches.iter().enumerate() {
+            consume(i, reader.samples(b)?)?;
+        }
+        return Ok(());
+    }
+    let next_job = AtomicUsize::new(0);
+    // a worker may only take batch i once the consumer is within `prefetch` of it
+    let consumed = AtomicUsize::new(0);
+    let prefetch = cfg.prefetch.max(1);
+    std::thread::scope(|scope| -> Result<()> {
+        let (tx, rx) = mpsc::sync_channel::<(usize, Result<Vec<Sample>>)>(prefetch);
+        for _ in 0..cfg.workers {
+            let tx = tx.clone();
+            let (batches, next_job, consumed) = (&batches, &next_job, &consumed);
+            scope.spawn(move || loop {
+                let i = next_job.fetch_add(1, Ordering::SeqCst);
+                if i >= batches.len() {
+                    break;
+                }
+                while i >= consumed.load(Ordering::SeqCst) + prefetch {
+                    std::thread::sleep(std::time::Duration::from_millis(1));
+                }
+                let result = reader.samples(&batches[i]);
+                if tx.send((i, result)).is_err() {
+                    break; // the consumer stopped
+                }
+            });
+        }
+        drop(tx);
+        // on every way out (an error included), release workers waiting for the window
+        struct Release<'a>(&'a AtomicUsize);
+        impl Drop for Release<'_> {
+            fn drop(&mut self) {
+                self.0.store(usize::MAX / 2, Ordering::SeqCst);
+            }
+        }
+        let _release = Release(&consumed);
+        let mut waiting: BTreeMap<usize, Vec<Sample>> = BTreeMap::new();
+        let mut want = 0;
+        while want < batches.len() {
+            if let Some(batch) = waiting.remove(&want) {
+                consume(want, batch)?;
+                want += 1;
+                consumed.store(want, Ordering::SeqCst);
+                continue;
+            }
+            match rx.recv() {
+                Ok((i, result)) => {
+                    waiting.insert(i, result?);
+                }
+                Err(_) => break,
+            }
+        }
+        Ok(())
+    })
+}
