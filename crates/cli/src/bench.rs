@@ -42,12 +42,8 @@ pub struct PolicyArgs {
     /// DiT shape: tiny, dit-b, dit-l.
     #[arg(long, default_value = "tiny")]
     dit: String,
-    #[arg(long, default_value_t = 20)]
-    runs: usize,
-    #[arg(long, default_value_t = 3)]
-    warmup: usize,
-    #[arg(long, default_value_t = 2)]
-    threads: i32,
+    #[command(flatten)]
+    timing: TimingArgs,
     /// Tokens the AR-CoT variant generates before acting.
     #[arg(long, default_value_t = 64)]
     cot_tokens: usize,
@@ -55,11 +51,9 @@ pub struct PolicyArgs {
     device: String,
 }
 
+/// How timings are taken.
 #[derive(clap::Args)]
-pub struct VlmArgs {
-    /// Model shape: tiny, small, qwen3vl-2b, qwen3vl-4b (random weights).
-    #[arg(long, default_value = "tiny")]
-    preset: String,
+pub struct TimingArgs {
     #[arg(long, default_value_t = 20)]
     runs: usize,
     #[arg(long, default_value_t = 3)]
@@ -67,6 +61,15 @@ pub struct VlmArgs {
     /// CPU threads for libtorch (and the reference).
     #[arg(long, default_value_t = 2)]
     threads: i32,
+}
+
+#[derive(clap::Args)]
+pub struct VlmArgs {
+    /// Model shape: tiny, small, qwen3vl-2b, qwen3vl-4b (random weights).
+    #[arg(long, default_value = "tiny")]
+    preset: String,
+    #[command(flatten)]
+    timing: TimingArgs,
     /// Text tokens after the image.
     #[arg(long, default_value_t = 40)]
     text_tokens: i64,
@@ -94,7 +97,7 @@ pub fn run(which: Which) -> Result<()> {
 fn vlm(args: &VlmArgs) -> Result<()> {
     let device = parse_device(&args.device)?;
     let kind = parse_dtype(&args.dtype)?;
-    tch::set_num_threads(args.threads);
+    tch::set_num_threads(args.timing.threads);
     tch::manual_seed(0);
     let cfg = presets::qwen3_vl(&args.preset)?;
     let mut vs = tch::nn::VarStore::new(device);
@@ -104,7 +107,7 @@ fn vlm(args: &VlmArgs) -> Result<()> {
     inputs.pixel_values = inputs.pixel_values.map(|p| p.to_kind(kind));
     let seq_len = inputs.input_ids.size()[1];
     let _guard = tch::no_grad_guard();
-    let ours = time_runs(device, args.warmup, args.runs, || {
+    let ours = time_runs(device, args.timing.warmup, args.timing.runs, || {
         model.forward(&inputs).map(|_| ())
     })?;
     println!(
@@ -116,7 +119,7 @@ fn vlm(args: &VlmArgs) -> Result<()> {
         ours.p10_ms,
         ours.p90_ms,
         ours.runs,
-        args.threads
+        args.timing.threads
     );
     let reference = match &args.reference {
         Some(python) => Some(reference_timing(python, args)?),
@@ -135,7 +138,7 @@ fn vlm(args: &VlmArgs) -> Result<()> {
             "preset": args.preset,
             "device": format!("{device:?}"),
             "dtype": args.dtype,
-            "threads": args.threads,
+            "threads": args.timing.threads,
             "seq_len": seq_len,
             "dualcot": ours,
             "reference": reference,
@@ -157,9 +160,9 @@ fn reference_timing(python: &PathBuf, args: &VlmArgs) -> Result<serde_json::Valu
         .args(["--config", &args.preset, "--json"])
         .args([
             "--runs",
-            &args.runs.to_string(),
+            &args.timing.runs.to_string(),
             "--threads",
-            &args.threads.to_string(),
+            &args.timing.threads.to_string(),
         ])
         .output()
         .with_context(|| format!("running {}", python.display()))?;
@@ -185,7 +188,7 @@ fn policy_latency(args: &PolicyArgs) -> Result<()> {
     use policy::sequence::PromptTokens;
     use policy::{CotMode, DualCotPolicy, ImageInput, Observation, PolicyConfig};
     let device = parse_device(&args.device)?;
-    tch::set_num_threads(args.threads);
+    tch::set_num_threads(args.timing.threads);
     let cfg = presets::qwen3_vl(&args.preset)?;
     let probe = synthetic_prompt(&cfg, [1, 14, 14], 0, device)?;
     let ids: Vec<i64> = Vec::<i64>::try_from(probe.input_ids.flatten(0, -1))?;
@@ -221,20 +224,23 @@ fn policy_latency(args: &PolicyArgs) -> Result<()> {
         pc.cot = cot;
         let policy = DualCotPolicy::new(&cfg, tokens.clone(), pc, device)?;
         let obs = [observation()?];
-        let t = time_runs(device, args.warmup, args.runs, || {
+        let t = time_runs(device, args.timing.warmup, args.timing.runs, || {
             policy.predict(&obs).map(|_| ())
         })?;
         rows.push((label, t));
         if cot == CotMode::None {
-            let t = time_runs(device, args.warmup.min(1), args.runs.min(5), || {
-                policy.predict_ar_cot(&obs[0], args.cot_tokens).map(|_| ())
-            })?;
+            let t = time_runs(
+                device,
+                args.timing.warmup.min(1),
+                args.timing.runs.min(5),
+                || policy.predict_ar_cot(&obs[0], args.cot_tokens).map(|_| ()),
+            )?;
             rows.push(("AR-CoT", t));
         }
     }
     println!(
         "policy latency, VLM {} + DiT {}, {device:?}, {} threads, random weights, AR-CoT {} tokens",
-        args.preset, args.dit, args.threads, args.cot_tokens
+        args.preset, args.dit, args.timing.threads, args.cot_tokens
     );
     println!("| variant | median ms | p10 | p90 | runs |");
     println!("|---|---|---|---|---|");
@@ -259,73 +265,77 @@ fn policy_latency(args: &PolicyArgs) -> Result<()> {
 }
 
 /// Decoded frames per second of one video file, and samples per second of the loader with one
-/// thread vs `workers` threads, on a synthetic AV1 dataset written for the run.
+/// thread vs `workers` threads, on synthetic two-camera datasets written for the run: cameras
+/// as AV1 video, then as PNG in parquet.
 fn loader_throughput(args: &LoaderArgs) -> Result<()> {
     use data::dataset::LeRobotDataset;
     use data::loader::{for_each_batch, LoaderConfig};
     use data::sample::{SampleReader, SampleSchema};
     use std::time::Instant;
-    let root = std::env::temp_dir().join(format!("dualcot-bench-loader-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    let start = Instant::now();
-    data::synthetic::write(
-        &root,
-        args.episodes,
-        args.frames,
-        args.size,
-        Some(data::video::EncodeOptions::default()),
-    )?;
-    println!(
-        "wrote {} episodes x {} frames, two {}x{} AV1 cameras, in {:.1} s",
-        args.episodes,
-        args.frames,
-        args.size,
-        args.size,
-        start.elapsed().as_secs_f64()
-    );
-    let first = root.join(format!(
-        "videos/{}/chunk-000/file-000.mp4",
-        data::synthetic::CAMERAS[0]
-    ));
-    let start = Instant::now();
-    let frames = data::video::decode_all(&first)?;
-    let fps = frames.len() as f64 / start.elapsed().as_secs_f64();
-    println!(
-        "sequential decode: {} frames in one file at {fps:.0} frames/s",
-        frames.len()
-    );
-    let ds = LeRobotDataset::open(&root)?;
-    let schema = SampleSchema {
-        cameras: data::synthetic::CAMERAS
-            .iter()
-            .map(|c| (*c).to_owned())
-            .collect(),
-        horizon: 8,
-        ..Default::default()
-    };
-    let reader = SampleReader::new(&ds, schema)?;
-    let mut rates = Vec::new();
-    for workers in [0, args.workers] {
-        let cfg = LoaderConfig {
-            batch_size: args.batch_size,
-            workers,
-            seed: 1,
+    for (label, video) in [
+        ("AV1 video", Some(data::video::EncodeOptions::default())),
+        ("PNG in parquet", None),
+    ] {
+        let root =
+            std::env::temp_dir().join(format!("dualcot-bench-loader-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let is_video = video.is_some();
+        let start = Instant::now();
+        data::synthetic::write(&root, args.episodes, args.frames, args.size, video)?;
+        println!(
+            "{label}: wrote {} episodes x {} frames, two {}x{} cameras, in {:.1} s",
+            args.episodes,
+            args.frames,
+            args.size,
+            args.size,
+            start.elapsed().as_secs_f64()
+        );
+        if is_video {
+            let first = root.join(format!(
+                "videos/{}/chunk-000/file-000.mp4",
+                data::synthetic::CAMERAS[0]
+            ));
+            let start = Instant::now();
+            let frames = data::video::decode_all(&first)?;
+            let fps = frames.len() as f64 / start.elapsed().as_secs_f64();
+            println!(
+                "  sequential decode: {} frames of one file at {fps:.0} frames/s",
+                frames.len()
+            );
+        }
+        let ds = LeRobotDataset::open(&root)?;
+        let schema = SampleSchema {
+            cameras: data::synthetic::CAMERAS
+                .iter()
+                .map(|c| (*c).to_owned())
+                .collect(),
+            horizon: 8,
             ..Default::default()
         };
-        let start = Instant::now();
-        let mut samples = 0;
-        for_each_batch(&reader, &cfg, 0, |_, batch| {
-            samples += batch.len();
-            Ok(())
-        })?;
-        let rate = samples as f64 / start.elapsed().as_secs_f64();
-        println!(
-            "loader, {} worker thread(s): {samples} shuffled samples (2 cameras each) at {rate:.1} samples/s",
-            workers.max(1)
-        );
-        rates.push(rate);
+        let reader = SampleReader::new(&ds, schema)?;
+        let mut rates = Vec::new();
+        for workers in [0, args.workers] {
+            let cfg = LoaderConfig {
+                batch_size: args.batch_size,
+                workers,
+                seed: 1,
+                ..Default::default()
+            };
+            let start = Instant::now();
+            let mut samples = 0;
+            for_each_batch(&reader, &cfg, 0, |_, batch| {
+                samples += batch.len();
+                Ok(())
+            })?;
+            let rate = samples as f64 / start.elapsed().as_secs_f64();
+            println!(
+                "  loader, {} thread(s): {samples} shuffled samples at {rate:.1} samples/s",
+                workers.max(1)
+            );
+            rates.push(rate);
+        }
+        println!("  threaded / single-threaded = {:.2}x", rates[1] / rates[0]);
+        let _ = std::fs::remove_dir_all(&root);
     }
-    println!("threaded / single-threaded = {:.2}x", rates[1] / rates[0]);
-    let _ = std::fs::remove_dir_all(&root);
     Ok(())
 }

@@ -278,12 +278,7 @@ impl DatasetWriter {
         table::write(&self.root.join(rel), &named)?;
 
         // videos: one file per camera, episodes back to back on the time axis
-        let video_keys: Vec<String> = self
-            .features
-            .iter()
-            .filter(|(_, f)| f.dtype == "video")
-            .map(|(k, _)| k.clone())
-            .collect();
+        let video_keys = self.video_keys();
         for key in video_keys {
             let frames: Vec<RgbImage> = pending
                 .iter()
@@ -325,12 +320,7 @@ impl DatasetWriter {
             pandas_index_metadata("task", &[("task_index", "int64", "int64")]),
         )?;
         // episodes
-        let video_keys: Vec<String> = self
-            .features
-            .iter()
-            .filter(|(_, f)| f.dtype == "video")
-            .map(|(k, _)| k.clone())
-            .collect();
+        let video_keys = self.video_keys();
         let mut cols: Vec<(String, Column)> = vec![
             (
                 "episode_index".into(),
@@ -407,6 +397,14 @@ impl DatasetWriter {
             &serde_json::to_value(&info).map_err(|e| DataError::input(e.to_string()))?,
         )?;
         Ok(info)
+    }
+
+    fn video_keys(&self) -> Vec<String> {
+        self.features
+            .iter()
+            .filter(|(_, f)| f.dtype == "video")
+            .map(|(k, _)| k.clone())
+            .collect()
     }
 
     fn info(&self) -> Info {
