@@ -3,6 +3,8 @@
 
 mod bench;
 mod data_cmd;
+mod sim_cmd;
+mod sim_record;
 mod vlm_forward;
 
 use anyhow::Result;
@@ -29,6 +31,11 @@ enum Command {
     Data {
         #[command(subcommand)]
         which: data_cmd::DataCommand,
+    },
+    /// The embedded tabletop benchmark: render, eval, record, tasks, bench.
+    Sim {
+        #[command(subcommand)]
+        cmd: sim_cmd::SimCommand,
     },
     /// Benchmarks.
     Bench {
@@ -64,6 +71,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::VlmForward(args) => vlm_forward::run(&args),
         Command::Bench { which } => bench::run(which),
         Command::Data { which } => data_cmd::run(which),
+        Command::Sim { cmd } => sim_cmd::run(cmd),
     }
 }
 

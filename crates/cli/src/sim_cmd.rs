@@ -1,0 +1,149 @@
+//! `dualcot sim ...`: the embedded tabletop benchmark (render scenes, evaluate policies,
+//! time the renderer). Parsing and printing only; the work is done by the `sim` crate.
+
+use anyhow::{Context, Result};
+use std::path::PathBuf;
+
+#[derive(clap::Subcommand)]
+pub enum SimCommand {
+    /// Write PNGs (agent + wrist camera, RGB + depth) of a task's first initial states.
+    Render {
+        /// spatial, object, goal or long.
+        #[arg(long, default_value = "spatial")]
+        suite: String,
+        /// Task index within the suite (see `dualcot sim tasks`).
+        #[arg(long, default_value_t = 0)]
+        task: usize,
+        /// How many initial states (from 0).
+        #[arg(long, default_value_t = 3)]
+        count: usize,
+        /// Image side in pixels.
+        #[arg(long, default_value_t = 64)]
+        res: u32,
+        #[arg(long, default_value = "runs/sim_render")]
+        out: PathBuf,
+    },
+    /// Closed-loop evaluation of a built-in policy over the suites.
+    Eval {
+        /// expert, random or noop.
+        #[arg(long, default_value = "expert")]
+        policy: String,
+        /// A suite, a comma-separated list, or "all".
+        #[arg(long, default_value = "all")]
+        suite: String,
+        /// Episodes per task (1..=50).
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Actions executed from each chunk before the policy is queried again.
+        #[arg(long, default_value_t = 8)]
+        replan: usize,
+        /// Image side in pixels for policies that look at images.
+        #[arg(long, default_value_t = 64)]
+        res: u32,
+        /// Write report.md, report.json, summary.json, success.png and rollouts.png here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Print one JSON summary object as the last line of output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Record expert demonstrations as a LeRobot v3.0 dataset.
+    Record(crate::sim_record::RecordArgs),
+    /// List the suites and their tasks.
+    Tasks,
+    /// Rendered steps per second (one core, both cameras, RGB + depth).
+    Bench {
+        #[arg(long, default_value_t = 64)]
+        res: u32,
+        #[arg(long, default_value_t = 2000)]
+        steps: usize,
+        #[arg(long, default_value_t = 5)]
+        runs: usize,
+    },
+}
+
+pub fn run(cmd: SimCommand) -> Result<()> {
+    match cmd {
+        SimCommand::Render {
+            suite,
+            task,
+            count,
+            res,
+            out,
+        } => {
+            let suite = sim::Suite::parse(&suite)?;
+            let renderer = sim::Renderer::new(res, res)?;
+            let t = suite.task(task)?;
+            println!("{} task {}: {}", suite, task, t.instruction);
+            let files = sim::report::write_initial_states(suite, task, count, &renderer, &out)
+                .with_context(|| format!("rendering into {}", out.display()))?;
+            for f in &files {
+                println!("wrote {}", f.display());
+            }
+            Ok(())
+        }
+        SimCommand::Eval {
+            policy,
+            suite,
+            episodes,
+            seed,
+            replan,
+            res,
+            out,
+            json,
+        } => {
+            let mut p = sim::make_policy(&policy, seed)?;
+            let cfg = sim::EvalConfig {
+                suites: sim::Suite::parse_list(&suite)?,
+                episodes_per_task: episodes,
+                seed,
+                replan,
+                renderer: sim::Renderer::new(res, res)?,
+                ..sim::EvalConfig::default()
+            };
+            let report = sim::evaluate(p.as_mut(), &cfg)?;
+            print!("{}", report.table());
+            if let Some(dir) = out {
+                let files = sim::write_report(&report, &dir)
+                    .with_context(|| format!("writing the report into {}", dir.display()))?;
+                for f in &files {
+                    println!("wrote {}", f.display());
+                }
+            }
+            if json {
+                println!("{}", report.summary_json());
+            }
+            Ok(())
+        }
+        SimCommand::Record(args) => crate::sim_record::run(&args),
+        SimCommand::Tasks => {
+            for s in sim::Suite::ALL {
+                println!(
+                    "{} ({} initial states per task, max {} steps)",
+                    s,
+                    sim::INIT_STATES,
+                    s.max_steps()
+                );
+                for t in s.tasks() {
+                    println!("  {:>2}  {}", t.index, t.instruction);
+                }
+            }
+            Ok(())
+        }
+        SimCommand::Bench { res, steps, runs } => {
+            let r =
+                sim::bench::rendered_steps_per_second(sim::Renderer::new(res, res)?, steps, runs)?;
+            println!(
+                "{}x{}, 2 cameras, RGB + depth, 1 thread: median {:.0} steps/s over {} runs of {} steps",
+                r.width,
+                r.height,
+                r.median_steps_per_s,
+                r.runs.len(),
+                r.steps_per_run
+            );
+            Ok(())
+        }
+    }
+}

@@ -1,0 +1,166 @@
+//! `dualcot sim record`: expert demonstrations of the embedded benchmark written as a LeRobot
+//! v3.0 dataset through the data crate — the same path real datasets take.
+//!
+//! Features: `observation.images.image` / `observation.images.wrist_image` (RGB, mp4 or PNG),
+//! `observation.images.depth` / `observation.images.wrist_depth` (millimetres as 16 bits packed
+//! into the red (high byte) and green (low byte) channels of a lossless PNG),
+//! `observation.state` (8), `action` (7), `cot` (text).
+
+use anyhow::{Context, Result};
+use data::meta::Feature;
+use data::writer::{DatasetWriter, FrameData, WriterOptions};
+use sim::episode::{record_episode, RecordOptions};
+use sim::render::{DepthImage, Renderer, RgbImage as SimRgb};
+use sim::task::Suite;
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct RecordArgs {
+    /// spatial, object, goal, long, a comma list, or all.
+    #[arg(long, default_value = "all")]
+    suite: String,
+    #[arg(long, default_value_t = 5)]
+    episodes_per_task: usize,
+    #[arg(long)]
+    out: PathBuf,
+    /// Image side in pixels.
+    #[arg(long, default_value_t = 64)]
+    resolution: u32,
+    /// Std of the expert's action noise, for diverse demonstrations.
+    #[arg(long, default_value_t = 0.05)]
+    noise: f32,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Store RGB cameras as AV1 video instead of PNG.
+    #[arg(long)]
+    video: bool,
+}
+
+pub const AGENT: &str = "observation.images.image";
+pub const WRIST: &str = "observation.images.wrist_image";
+pub const AGENT_DEPTH: &str = "observation.images.depth";
+pub const WRIST_DEPTH: &str = "observation.images.wrist_depth";
+
+pub fn run(args: &RecordArgs) -> Result<()> {
+    let suites = Suite::parse_list(&args.suite)?;
+    let res = args.resolution as i64;
+    let camera = |dtype: &str, info: Option<serde_json::Value>| Feature {
+        dtype: dtype.into(),
+        shape: vec![res, res, 3],
+        names: Some(serde_json::json!(["height", "width", "channels"])),
+        info,
+    };
+    let rgb_dtype = if args.video { "video" } else { "image" };
+    let depth_info =
+        serde_json::json!({"depth.encoding": "uint16 millimetres, R = high byte, G = low byte"});
+    let mut features = BTreeMap::new();
+    features.insert(AGENT.to_owned(), camera(rgb_dtype, None));
+    features.insert(WRIST.to_owned(), camera(rgb_dtype, None));
+    features.insert(
+        AGENT_DEPTH.to_owned(),
+        camera("image", Some(depth_info.clone())),
+    );
+    features.insert(WRIST_DEPTH.to_owned(), camera("image", Some(depth_info)));
+    let vector = |n: i64| Feature {
+        dtype: "float32".into(),
+        shape: vec![n],
+        names: None,
+        info: None,
+    };
+    features.insert("observation.state".into(), vector(8));
+    features.insert("action".into(), vector(7));
+    features.insert(
+        "cot".into(),
+        Feature {
+            dtype: "string".into(),
+            shape: vec![1],
+            names: None,
+            info: None,
+        },
+    );
+    let opts = WriterOptions {
+        fps: 10.0,
+        robot_type: Some("dualcot-tabletop".into()),
+        video: args.video.then(data::video::EncodeOptions::default),
+        episodes_per_file: 50,
+    };
+    let mut writer = DatasetWriter::create(&args.out, features, opts)?;
+    let record = RecordOptions {
+        renderer: Renderer {
+            width: args.resolution,
+            height: args.resolution,
+        },
+        noise: args.noise,
+        seed: args.seed,
+        max_steps: None,
+    };
+    let total: usize = suites
+        .iter()
+        .map(|s| s.tasks().len() * args.episodes_per_task)
+        .sum();
+    let bar = indicatif::ProgressBar::new(total as u64).with_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg:>10} [{bar:30}] {pos}/{len} episodes, {elapsed} (ETA {eta})",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let (mut frames_total, mut failed) = (0, 0);
+    for suite in &suites {
+        bar.set_message(suite.name());
+        for task in 0..suite.tasks().len() {
+            for init in 0..args.episodes_per_task {
+                let ep = record_episode(*suite, task, init, &record).with_context(|| {
+                    format!("recording {} task {task} init {init}", suite.name())
+                })?;
+                if !ep.success {
+                    failed += 1;
+                }
+                frames_total += ep.frames.len();
+                let frames = ep.frames.iter().map(to_frame).collect::<Result<Vec<_>>>()?;
+                writer.add_episode(&ep.instruction, frames)?;
+                bar.inc(1);
+            }
+        }
+    }
+    bar.finish_and_clear();
+    let info = writer.finish()?;
+    println!(
+        "{}: {} episodes, {frames_total} frames, {} tasks ({failed} expert episodes did not succeed)",
+        args.out.display(),
+        info.total_episodes,
+        info.total_tasks
+    );
+    Ok(())
+}
+
+fn to_frame(f: &sim::episode::Frame) -> Result<FrameData> {
+    let mut out = FrameData::default();
+    out.images.insert(AGENT.into(), rgb(&f.agent_rgb)?);
+    out.images.insert(WRIST.into(), rgb(&f.wrist_rgb)?);
+    out.images
+        .insert(AGENT_DEPTH.into(), packed_depth(&f.agent_depth)?);
+    out.images
+        .insert(WRIST_DEPTH.into(), packed_depth(&f.wrist_depth)?);
+    out.vectors
+        .insert("observation.state".into(), f.state.to_vec());
+    out.vectors.insert("action".into(), f.action.to_vec());
+    out.texts.insert("cot".into(), f.cot.clone());
+    Ok(out)
+}
+
+fn rgb(img: &SimRgb) -> Result<image::RgbImage> {
+    image::RgbImage::from_raw(img.width, img.height, img.data.clone())
+        .context("rendered image has the wrong size")
+}
+
+/// Depth in millimetres, 16 bits split over R (high) and G (low): lossless in PNG.
+fn packed_depth(depth: &DepthImage) -> Result<image::RgbImage> {
+    let mm = depth.to_mm();
+    let mut bytes = Vec::with_capacity(mm.len() * 3);
+    for v in mm {
+        bytes.extend_from_slice(&[(v >> 8) as u8, (v & 0xff) as u8, 0]);
+    }
+    image::RgbImage::from_raw(depth.width, depth.height, bytes)
+        .context("depth image has the wrong size")
+}

@@ -1,0 +1,107 @@
+//! The embedded benchmark through the CLI: expert/random evaluation JSON, and recorded
+//! demonstrations read back as a LeRobot dataset.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn dualcot(args: &[&str]) -> String {
+    let out = Command::new(env!("CARGO_BIN_EXE_dualcot"))
+        .args(args)
+        .output()
+        .expect("run dualcot");
+    assert!(
+        out.status.success(),
+        "dualcot {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn last_json(stdout: &str) -> serde_json::Value {
+    serde_json::from_str(stdout.lines().last().unwrap_or("")).expect("last line is JSON")
+}
+
+#[test]
+fn sim_eval_json_scores_expert_and_random() {
+    let expert = last_json(&dualcot(&[
+        "sim",
+        "eval",
+        "--policy",
+        "expert",
+        "--suite",
+        "spatial,long",
+        "--episodes",
+        "2",
+        "--json",
+    ]));
+    assert_eq!(expert["overall"].as_f64(), Some(1.0), "{expert}");
+    assert_eq!(expert["suites"]["long"]["episodes"].as_u64(), Some(12));
+    let random = last_json(&dualcot(&[
+        "sim",
+        "eval",
+        "--policy",
+        "random",
+        "--suite",
+        "spatial",
+        "--episodes",
+        "2",
+        "--json",
+    ]));
+    assert!(random["overall"].as_f64().unwrap() < 0.2, "{random}");
+}
+
+#[test]
+fn recorded_demonstrations_read_back_as_a_lerobot_dataset() {
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sim-record");
+    let _ = std::fs::remove_dir_all(&out);
+    let dir = out.to_str().unwrap();
+    dualcot(&[
+        "sim",
+        "record",
+        "--suite",
+        "object",
+        "--episodes-per-task",
+        "1",
+        "--out",
+        dir,
+    ]);
+    let dump = out.join("frame");
+    let info = last_json(&dualcot(&[
+        "data",
+        "inspect",
+        dir,
+        "--episode",
+        "2",
+        "--frame",
+        "5",
+        "--dump-images",
+        dump.to_str().unwrap(),
+        "--json",
+    ]));
+    assert_eq!(info["codebase_version"], "v3.0");
+    assert_eq!(
+        info["total_episodes"].as_u64(),
+        Some(7),
+        "one episode per object task"
+    );
+    for key in [
+        "observation.images.image",
+        "observation.images.wrist_image",
+        "observation.images.depth",
+    ] {
+        assert_eq!(
+            info["frame"]["images"][key],
+            serde_json::json!([64, 64, 3]),
+            "{key}"
+        );
+        assert!(dump.join(format!("{key}.png")).is_file());
+    }
+    assert_eq!(info["frame"]["state"].as_array().unwrap().len(), 8);
+    assert_eq!(info["frame"]["action"].as_array().unwrap().len(), 7);
+    let cot = info["frame"]["cot"].as_str().unwrap();
+    assert!(
+        cot.starts_with("<think>State:") && cot.contains("Location:") && cot.contains("Action:"),
+        "{cot}"
+    );
+    assert!(!info["frame"]["task"].as_str().unwrap().is_empty());
+}

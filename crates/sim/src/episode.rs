@@ -1,0 +1,97 @@
+//! Expert rollouts for recording datasets: every frame's images (both cameras, RGB and
+//! depth), proprio state, action, instruction and CoT text.
+
+use crate::expert::Expert;
+use crate::render::{DepthImage, Renderer, RgbImage};
+use crate::task::Suite;
+use crate::world::Action;
+use crate::SimError;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Frame {
+    pub agent_rgb: RgbImage,
+    pub wrist_rgb: RgbImage,
+    /// Metres along the optical axis; `DepthImage::to_mm` gives the u16 millimetre image.
+    pub agent_depth: DepthImage,
+    pub wrist_depth: DepthImage,
+    /// 8-D proprio before the action.
+    pub state: [f32; 8],
+    pub action: Action,
+    /// `<think>State: ... Location: ... Action: ...</think>`
+    pub cot: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Episode {
+    pub suite: Suite,
+    pub task_index: usize,
+    pub instruction: String,
+    pub init_index: usize,
+    pub frames: Vec<Frame>,
+    /// The task's success predicate held after the last frame's action.
+    pub success: bool,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct RecordOptions {
+    pub renderer: Renderer,
+    /// Std of the expert's translation-action noise (0 = clean); 0.1 gives diverse demos.
+    pub noise: f32,
+    pub seed: u64,
+    /// Defaults to the suite's step budget.
+    pub max_steps: Option<usize>,
+}
+
+impl Default for RecordOptions {
+    fn default() -> Self {
+        Self {
+            renderer: Renderer::default(),
+            noise: 0.0,
+            seed: 0,
+            max_steps: None,
+        }
+    }
+}
+
+/// Roll the expert out from initial state `init_index` of a task and record every frame.
+/// The episode ends at success (the frame whose action achieved it is the last) or at the
+/// step budget.
+pub fn record_episode(
+    suite: Suite,
+    task_index: usize,
+    init_index: usize,
+    opts: &RecordOptions,
+) -> Result<Episode, SimError> {
+    let task = suite.task(task_index)?;
+    let mut world = task.initial_state(init_index)?;
+    let max_steps = opts.max_steps.unwrap_or(suite.max_steps());
+    let seed = opts.seed ^ ((suite as u64) << 40) ^ ((task_index as u64) << 20) ^ init_index as u64;
+    let mut expert = Expert::new(task.clone(), opts.noise, seed);
+    let mut frames = Vec::new();
+    let mut success = task.success(&world);
+    while !success && frames.len() < max_steps {
+        let views = opts.renderer.render_views(&world);
+        let state = world.proprio();
+        let (action, cot) = expert.act(&world);
+        world.step(&action)?;
+        frames.push(Frame {
+            agent_rgb: views.agent_rgb,
+            wrist_rgb: views.wrist_rgb,
+            agent_depth: views.agent_depth,
+            wrist_depth: views.wrist_depth,
+            state,
+            action,
+            cot,
+        });
+        success = task.success(&world);
+    }
+    Ok(Episode {
+        suite,
+        task_index,
+        instruction: task.instruction.clone(),
+        init_index,
+        frames,
+        success,
+    })
+}

@@ -1,0 +1,314 @@
+//! Closed-loop evaluation of a [`Policy`] over suites, with chunked execution and a replan
+//! interval as LIBERO clients do. Success is the task predicate on the simulator state.
+
+use crate::policy::{Observation, Policy};
+use crate::render::{Renderer, RgbImage, View};
+use crate::task::{Suite, INIT_STATES};
+use crate::SimError;
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug)]
+pub struct EvalConfig {
+    pub suites: Vec<Suite>,
+    /// Episodes per task (1..=50); episode e uses initial state (seed + e) mod 50.
+    pub episodes_per_task: usize,
+    pub seed: u64,
+    /// Actions executed from each chunk before the policy is queried again (≥ 1).
+    pub replan: usize,
+    pub renderer: Renderer,
+    /// Overrides every suite's step budget.
+    pub max_steps: Option<usize>,
+    /// Rollouts per suite whose agent-view frames (every max_steps/12 steps and the last) are
+    /// kept for the report strip; the suite's first failure is kept as well.
+    pub rollouts_per_suite: usize,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        Self {
+            suites: Suite::ALL.to_vec(),
+            episodes_per_task: 10,
+            seed: 0,
+            replan: 8,
+            renderer: Renderer::default(),
+            max_steps: None,
+            rollouts_per_suite: 2,
+        }
+    }
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EpisodeResult {
+    pub suite: Suite,
+    pub task_index: usize,
+    pub init_index: usize,
+    pub success: bool,
+    pub steps: usize,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TaskResult {
+    pub task_index: usize,
+    pub instruction: String,
+    pub episodes: usize,
+    pub successes: usize,
+    pub success_rate: f32,
+    pub mean_steps: f32,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SuiteResult {
+    pub suite: Suite,
+    pub tasks: Vec<TaskResult>,
+    pub episodes: usize,
+    pub successes: usize,
+    pub success_rate: f32,
+    pub mean_steps: f32,
+    pub max_steps: usize,
+}
+
+/// Agent-view frames of one rollout, for the report's strip.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Rollout {
+    pub suite: Suite,
+    pub task_index: usize,
+    pub init_index: usize,
+    pub instruction: String,
+    pub success: bool,
+    pub frames: Vec<RgbImage>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EvalReport {
+    pub policy: String,
+    pub seed: u64,
+    pub replan: usize,
+    pub suites: Vec<SuiteResult>,
+    pub episodes: Vec<EpisodeResult>,
+    /// Mean of the per-suite success rates.
+    pub overall: f32,
+    #[serde(skip)]
+    pub rollouts: Vec<Rollout>,
+}
+
+impl EvalReport {
+    /// `{"suites": {"<suite>": {"success_rate": f, "episodes": n}, ...}, "overall": f}`
+    pub fn summary_json(&self) -> serde_json::Value {
+        let mut suites = serde_json::Map::new();
+        for s in &self.suites {
+            suites.insert(
+                s.suite.name().to_string(),
+                serde_json::json!({"success_rate": s.success_rate, "episodes": s.episodes}),
+            );
+        }
+        serde_json::json!({"suites": suites, "overall": self.overall})
+    }
+
+    /// A markdown table: one row per task, a summary row per suite, and the overall rate.
+    pub fn markdown(&self) -> String {
+        let mut s = format!(
+            "# Evaluation: policy `{}` (seed {}, replan {})\n\n| suite | task | instruction | success | episodes | mean steps |\n|---|---|---|---|---|---|\n",
+            self.policy, self.seed, self.replan
+        );
+        for r in &self.suites {
+            for t in &r.tasks {
+                s += &format!(
+                    "| {} | {} | {} | {:.1}% | {} | {:.1} |\n",
+                    r.suite,
+                    t.task_index,
+                    t.instruction,
+                    100.0 * t.success_rate,
+                    t.episodes,
+                    t.mean_steps
+                );
+            }
+            s += &format!(
+                "| **{}** | all | (max {} steps) | **{:.1}%** | {} | {:.1} |\n",
+                r.suite,
+                r.max_steps,
+                100.0 * r.success_rate,
+                r.episodes,
+                r.mean_steps
+            );
+        }
+        s += &format!(
+            "\n**Overall (mean over suites): {:.1}%**\n",
+            100.0 * self.overall
+        );
+        s
+    }
+
+    /// A plain-text table for the terminal.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "{:<8} {:>9} {:>9} {:>11}\n",
+            "suite", "success", "episodes", "mean steps"
+        );
+        for r in &self.suites {
+            s += &format!(
+                "{:<8} {:>8.1}% {:>9} {:>11.1}\n",
+                r.suite.name(),
+                100.0 * r.success_rate,
+                r.episodes,
+                r.mean_steps
+            );
+        }
+        s += &format!("{:<8} {:>8.1}%\n", "overall", 100.0 * self.overall);
+        s
+    }
+}
+
+/// Run `policy` closed loop over the configured suites.
+pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport, SimError> {
+    if cfg.replan == 0 {
+        return Err(SimError::Config(
+            "replan interval must be at least 1".into(),
+        ));
+    }
+    if cfg.episodes_per_task == 0 || cfg.episodes_per_task > INIT_STATES {
+        return Err(SimError::Config(format!(
+            "episodes per task must be in 1..={INIT_STATES}, got {}",
+            cfg.episodes_per_task
+        )));
+    }
+    if cfg.suites.is_empty() {
+        return Err(SimError::Config("no suites selected".into()));
+    }
+    let mut suites = Vec::new();
+    let mut episodes = Vec::new();
+    let mut rollouts = Vec::new();
+    for &suite in &cfg.suites {
+        let tasks = suite.tasks();
+        let max_steps = cfg.max_steps.unwrap_or(suite.max_steps());
+        let mut task_results = Vec::new();
+        let mut kept = 0;
+        // besides the planned rollouts, keep the suite's first failure (among the first 20
+        // episodes) so the strip shows both outcomes
+        let (mut kept_fail, mut probes) = (false, 0);
+        for task in &tasks {
+            let mut succ = 0;
+            let mut steps_sum = 0usize;
+            for e in 0..cfg.episodes_per_task {
+                let init = (cfg.seed as usize % INIT_STATES + e) % INIT_STATES;
+                // keep the first episode of evenly spread tasks
+                let keep = kept < cfg.rollouts_per_suite
+                    && e == 0
+                    && task.index * cfg.rollouts_per_suite.max(1) / tasks.len().max(1) >= kept;
+                let probe = !keep && !kept_fail && probes < 20 && cfg.rollouts_per_suite > 0;
+                probes += probe as usize;
+                let (success, steps, frames) =
+                    run_episode(policy, task, init, max_steps, cfg, keep || probe)?;
+                if keep || (probe && !success) {
+                    kept += keep as usize;
+                    kept_fail |= !success;
+                    rollouts.push(Rollout {
+                        suite,
+                        task_index: task.index,
+                        init_index: init,
+                        instruction: task.instruction.clone(),
+                        success,
+                        frames,
+                    });
+                }
+                succ += success as usize;
+                steps_sum += steps;
+                episodes.push(EpisodeResult {
+                    suite,
+                    task_index: task.index,
+                    init_index: init,
+                    success,
+                    steps,
+                });
+            }
+            let n = cfg.episodes_per_task;
+            task_results.push(TaskResult {
+                task_index: task.index,
+                instruction: task.instruction.clone(),
+                episodes: n,
+                successes: succ,
+                success_rate: succ as f32 / n as f32,
+                mean_steps: steps_sum as f32 / n as f32,
+            });
+        }
+        let n: usize = task_results.iter().map(|t| t.episodes).sum();
+        let s: usize = task_results.iter().map(|t| t.successes).sum();
+        let steps: f32 = task_results
+            .iter()
+            .map(|t| t.mean_steps * t.episodes as f32)
+            .sum();
+        suites.push(SuiteResult {
+            suite,
+            tasks: task_results,
+            episodes: n,
+            successes: s,
+            success_rate: s as f32 / n.max(1) as f32,
+            mean_steps: steps / n.max(1) as f32,
+            max_steps,
+        });
+    }
+    let overall = suites.iter().map(|s| s.success_rate).sum::<f32>() / suites.len() as f32;
+    Ok(EvalReport {
+        policy: policy.name().to_string(),
+        seed: cfg.seed,
+        replan: cfg.replan,
+        suites,
+        episodes,
+        overall,
+        rollouts,
+    })
+}
+
+fn run_episode(
+    policy: &mut dyn Policy,
+    task: &crate::task::Task,
+    init: usize,
+    max_steps: usize,
+    cfg: &EvalConfig,
+    keep_frames: bool,
+) -> Result<(bool, usize, Vec<RgbImage>), SimError> {
+    let mut world = task.initial_state(init)?;
+    policy.reset(&task.instruction)?;
+    let mut frames = Vec::new();
+    let every = (max_steps / 12).max(1);
+    let mut success = task.success(&world);
+    while !success && world.steps < max_steps {
+        let mut obs = Observation {
+            instruction: task.instruction.clone(),
+            step: world.steps,
+            state: world.proprio(),
+            agent_rgb: None,
+            wrist_rgb: None,
+            agent_depth: None,
+            wrist_depth: None,
+            world: world.clone(),
+        };
+        if policy.needs_images() {
+            let v = cfg.renderer.render_views(&world);
+            obs.agent_rgb = Some(v.agent_rgb);
+            obs.wrist_rgb = Some(v.wrist_rgb);
+            obs.agent_depth = Some(v.agent_depth);
+            obs.wrist_depth = Some(v.wrist_depth);
+        }
+        let chunk = policy.act(&obs)?;
+        if chunk.is_empty() {
+            return Err(SimError::EmptyChunk {
+                policy: policy.name().to_string(),
+                step: world.steps,
+            });
+        }
+        for a in chunk.iter().take(cfg.replan) {
+            if keep_frames && world.steps % every == 0 {
+                frames.push(cfg.renderer.render(&world, View::Agent).0);
+            }
+            world.step(a)?;
+            success = task.success(&world);
+            if success || world.steps >= max_steps {
+                break;
+            }
+        }
+    }
+    if keep_frames {
+        frames.push(cfg.renderer.render(&world, View::Agent).0);
+    }
+    Ok((success, world.steps, frames))
+}

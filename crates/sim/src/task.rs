@@ -1,0 +1,428 @@
+//! Suites mirroring LIBERO's (spatial, object, goal, long): tasks with language
+//! instructions, seeded initial states and success predicates on the world state.
+
+use crate::rng::Rng;
+use crate::world::{Color, Kind, Object, Size, World};
+use crate::SimError;
+use serde::{Deserialize, Serialize};
+
+/// Initial states per task.
+pub const INIT_STATES: usize = 50;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Suite {
+    Spatial,
+    Object,
+    Goal,
+    Long,
+}
+
+impl Suite {
+    pub const ALL: [Suite; 4] = [Suite::Spatial, Suite::Object, Suite::Goal, Suite::Long];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Suite::Spatial => "spatial",
+            Suite::Object => "object",
+            Suite::Goal => "goal",
+            Suite::Long => "long",
+        }
+    }
+
+    /// Step budget per episode, like LIBERO's per-suite max steps.
+    pub fn max_steps(self) -> usize {
+        match self {
+            Suite::Spatial | Suite::Object | Suite::Goal => 160,
+            Suite::Long => 360,
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Suite, SimError> {
+        let t = s.trim().to_ascii_lowercase();
+        let t = t.strip_prefix("libero_").unwrap_or(&t);
+        Suite::ALL
+            .into_iter()
+            .find(|x| x.name() == t)
+            .ok_or_else(|| SimError::UnknownSuite(s.to_string()))
+    }
+
+    /// Suites named by a list like "spatial,long" or "all".
+    pub fn parse_list(s: &str) -> Result<Vec<Suite>, SimError> {
+        if s.trim().eq_ignore_ascii_case("all") {
+            return Ok(Suite::ALL.to_vec());
+        }
+        s.split(',').map(Suite::parse).collect()
+    }
+
+    pub fn tasks(self) -> Vec<Task> {
+        match self {
+            Suite::Spatial => spatial_tasks(),
+            Suite::Object => object_tasks(),
+            Suite::Goal => goal_tasks(),
+            Suite::Long => long_tasks(),
+        }
+    }
+
+    pub fn task(self, index: usize) -> Result<Task, SimError> {
+        let tasks = self.tasks();
+        let count = tasks.len();
+        tasks.into_iter().nth(index).ok_or(SimError::TaskIndex {
+            suite: self.name().to_string(),
+            index,
+            count,
+        })
+    }
+}
+
+impl std::fmt::Display for Suite {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Relation {
+    On,
+    In,
+}
+
+/// One sub-task: put object `obj` on / in object `target`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Goal {
+    pub obj: usize,
+    pub rel: Relation,
+    pub target: usize,
+}
+
+impl Goal {
+    pub fn satisfied(&self, w: &World) -> bool {
+        match self.rel {
+            Relation::On => w.is_on(self.obj, self.target),
+            Relation::In => w.is_in(self.obj, self.target),
+        }
+    }
+}
+
+/// Layout constraints making spatial references unambiguous (target index 0, distractor 1).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Layout {
+    Free,
+    LeftOf(usize),
+    RightOf(usize),
+    InFrontOf(usize),
+    Behind(usize),
+    NearestTo(usize),
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Task {
+    pub suite: Suite,
+    pub index: usize,
+    pub instruction: String,
+    /// Short text per sub-task, for the CoT.
+    pub subtasks: Vec<String>,
+    pub objects: Vec<Object>,
+    /// How the CoT names each object.
+    pub names: Vec<String>,
+    pub goals: Vec<Goal>,
+    pub layout: Layout,
+}
+
+impl Task {
+    /// All sub-tasks hold at once.
+    pub fn success(&self, w: &World) -> bool {
+        self.goals.iter().all(|g| g.satisfied(w))
+    }
+
+    /// Index of the first sub-task not yet satisfied (None when all are).
+    pub fn current_subtask(&self, w: &World) -> Option<usize> {
+        self.goals.iter().position(|g| !g.satisfied(w))
+    }
+
+    /// The seeded initial state `init` (0..INIT_STATES).
+    pub fn initial_state(&self, init: usize) -> Result<World, SimError> {
+        if init >= INIT_STATES {
+            return Err(SimError::InitIndex {
+                index: init,
+                count: INIT_STATES,
+            });
+        }
+        let mut rng = Rng::from_parts(&[self.suite as u64, self.index as u64, init as u64]);
+        for _ in 0..5000 {
+            let mut objs = self.objects.clone();
+            if !place_all(&mut objs, &mut rng) || !self.layout_ok(&objs) {
+                continue;
+            }
+            let g = [
+                rng.range(-0.06, 0.06),
+                rng.range(-0.02, 0.08),
+                rng.range(0.2, 0.26),
+            ];
+            let yaw = rng.range(-0.2, 0.2);
+            return Ok(World::new(objs, g, yaw));
+        }
+        Err(SimError::Sampling {
+            suite: self.suite.name().to_string(),
+            task: self.index,
+            init,
+        })
+    }
+
+    fn layout_ok(&self, o: &[Object]) -> bool {
+        const M: f32 = 0.05;
+        let (t, d) = (o[0].pos, o[1].pos);
+        match self.layout {
+            Layout::Free => true,
+            Layout::LeftOf(r) => t[0] < o[r].pos[0] - M && d[0] > o[r].pos[0] + M,
+            Layout::RightOf(r) => t[0] > o[r].pos[0] + M && d[0] < o[r].pos[0] - M,
+            Layout::InFrontOf(r) => t[1] < o[r].pos[1] - M && d[1] > o[r].pos[1] + M,
+            Layout::Behind(r) => t[1] > o[r].pos[1] + M && d[1] < o[r].pos[1] - M,
+            Layout::NearestTo(r) => {
+                let dist = |p: [f32; 3]| (p[0] - o[r].pos[0]).hypot(p[1] - o[r].pos[1]);
+                dist(t) < 0.2 && dist(t) + 0.1 < dist(d)
+            }
+        }
+    }
+}
+
+/// Non-overlapping positions on the table; fixtures (plates, boxes) first.
+fn place_all(objs: &mut [Object], rng: &mut Rng) -> bool {
+    for i in 0..objs.len() {
+        let mut ok = false;
+        for _ in 0..200 {
+            let h = objs[i].half;
+            let x = rng.range(-0.28 + h, 0.28 - h);
+            let y = rng.range(-0.12 + h, 0.26 - h);
+            objs[i].pos = [x, y, 0.0];
+            if !(0..i).any(|j| World::footprints_overlap(&objs[i], &objs[j], 0.03)) {
+                ok = true;
+                break;
+            }
+        }
+        if !ok {
+            return false;
+        }
+    }
+    true
+}
+
+fn obj(kind: Kind, color: Color, size: Size) -> Object {
+    Object::new(kind, color, size)
+}
+
+fn make(
+    suite: Suite,
+    index: usize,
+    instruction: &str,
+    scene: &[(Object, &str)],
+    goals: &[(usize, Relation, usize)],
+    layout: Layout,
+) -> Task {
+    let names: Vec<String> = scene.iter().map(|(_, n)| n.to_string()).collect();
+    let goals: Vec<Goal> = goals
+        .iter()
+        .map(|&(obj, rel, target)| Goal { obj, rel, target })
+        .collect();
+    let subtasks = goals
+        .iter()
+        .map(|g| {
+            let verb = match (g.rel, scene[g.target].0.kind) {
+                (Relation::In, _) => "in",
+                (Relation::On, Kind::Block) => "on top of",
+                (Relation::On, _) => "on",
+            };
+            format!("put the {} {} the {}", names[g.obj], verb, names[g.target])
+        })
+        .collect();
+    Task {
+        suite,
+        index,
+        instruction: instruction.to_string(),
+        subtasks,
+        objects: scene.iter().map(|(o, _)| o.clone()).collect(),
+        names,
+        goals,
+        layout,
+    }
+}
+
+use Relation::{In, On};
+
+fn spatial_tasks() -> Vec<Task> {
+    let scene = [
+        (
+            obj(Kind::Bowl, Color::Black, Size::Small),
+            "target black bowl",
+        ),
+        (
+            obj(Kind::Bowl, Color::Black, Size::Small),
+            "other black bowl",
+        ),
+        (obj(Kind::Plate, Color::White, Size::Small), "plate"),
+        (obj(Kind::Box, Color::Brown, Size::Large), "box"),
+        (obj(Kind::Block, Color::Red, Size::Small), "red block"),
+    ];
+    let s = Suite::Spatial;
+    let specs: [(&str, usize, Layout); 6] = [
+        (
+            "pick up the black bowl left of the plate and place it on the plate",
+            2,
+            Layout::LeftOf(2),
+        ),
+        (
+            "pick up the black bowl right of the plate and place it on the plate",
+            2,
+            Layout::RightOf(2),
+        ),
+        (
+            "pick up the black bowl in front of the box and place it on the plate",
+            2,
+            Layout::InFrontOf(3),
+        ),
+        (
+            "pick up the black bowl behind the box and place it on the plate",
+            2,
+            Layout::Behind(3),
+        ),
+        (
+            "pick up the black bowl next to the red block and place it on the plate",
+            2,
+            Layout::NearestTo(4),
+        ),
+        (
+            "pick up the black bowl left of the plate and place it in the box",
+            3,
+            Layout::LeftOf(2),
+        ),
+    ];
+    specs
+        .iter()
+        .enumerate()
+        .map(|(i, (text, target, layout))| {
+            let rel = if *target == 3 { In } else { On };
+            make(s, i, text, &scene, &[(0, rel, *target)], *layout)
+        })
+        .collect()
+}
+
+fn object_tasks() -> Vec<Task> {
+    let scene = [
+        (obj(Kind::Box, Color::Brown, Size::Large), "box"),
+        (obj(Kind::Block, Color::Red, Size::Small), "red block"),
+        (obj(Kind::Block, Color::Green, Size::Small), "green block"),
+        (obj(Kind::Block, Color::Blue, Size::Small), "blue block"),
+        (obj(Kind::Block, Color::Yellow, Size::Small), "yellow block"),
+        (
+            obj(Kind::Block, Color::Orange, Size::Small),
+            "small orange block",
+        ),
+        (
+            obj(Kind::Block, Color::Orange, Size::Large),
+            "large orange block",
+        ),
+        (obj(Kind::Bowl, Color::Purple, Size::Small), "purple bowl"),
+    ];
+    let s = Suite::Object;
+    let specs = [
+        ("pick up the red block and place it in the box", 1),
+        ("pick up the green block and place it in the box", 2),
+        ("pick up the blue block and place it in the box", 3),
+        ("pick up the yellow block and place it in the box", 4),
+        ("pick up the small orange block and place it in the box", 5),
+        ("pick up the large orange block and place it in the box", 6),
+        ("pick up the purple bowl and place it in the box", 7),
+    ];
+    specs
+        .iter()
+        .enumerate()
+        .map(|(i, (text, o))| make(s, i, text, &scene, &[(*o, In, 0)], Layout::Free))
+        .collect()
+}
+
+fn goal_tasks() -> Vec<Task> {
+    let scene = [
+        (obj(Kind::Block, Color::Red, Size::Small), "red block"),
+        (obj(Kind::Block, Color::Blue, Size::Small), "blue block"),
+        (obj(Kind::Block, Color::Green, Size::Small), "green block"),
+        (obj(Kind::Bowl, Color::Black, Size::Large), "bowl"),
+        (obj(Kind::Plate, Color::White, Size::Small), "plate"),
+        (obj(Kind::Box, Color::Brown, Size::Large), "box"),
+    ];
+    let s = Suite::Goal;
+    let specs: [(&str, (usize, Relation, usize)); 7] = [
+        ("put the red block in the bowl", (0, In, 3)),
+        ("put the red block on the plate", (0, On, 4)),
+        ("stack the red block on the blue block", (0, On, 1)),
+        ("put the blue block in the box", (1, In, 5)),
+        ("put the bowl on the plate", (3, On, 4)),
+        ("stack the blue block on the red block", (1, On, 0)),
+        ("put the green block in the bowl", (2, In, 3)),
+    ];
+    specs
+        .iter()
+        .enumerate()
+        .map(|(i, (text, g))| make(s, i, text, &scene, &[*g], Layout::Free))
+        .collect()
+}
+
+fn long_tasks() -> Vec<Task> {
+    let scene = [
+        (obj(Kind::Block, Color::Red, Size::Small), "red block"),
+        (obj(Kind::Block, Color::Green, Size::Small), "green block"),
+        (obj(Kind::Block, Color::Blue, Size::Small), "blue block"),
+        (obj(Kind::Block, Color::Yellow, Size::Small), "yellow block"),
+        (obj(Kind::Bowl, Color::Black, Size::Small), "bowl"),
+        (obj(Kind::Plate, Color::White, Size::Small), "plate"),
+        (obj(Kind::Box, Color::Brown, Size::Large), "box"),
+    ];
+    let s = Suite::Long;
+    type Spec = (&'static str, Vec<(usize, Relation, usize)>);
+    let specs: [Spec; 6] = [
+        (
+            "put the red block in the bowl and put the blue block on the plate",
+            vec![(0, In, 4), (2, On, 5)],
+        ),
+        (
+            "stack the blue block on the red block, then stack the green block on the blue block",
+            vec![(2, On, 0), (1, On, 2)],
+        ),
+        (
+            "put the red block, the green block and the blue block in the box",
+            vec![(0, In, 6), (1, In, 6), (2, In, 6)],
+        ),
+        (
+            "put the bowl on the plate, then put the yellow block in the bowl",
+            vec![(4, On, 5), (3, In, 4)],
+        ),
+        (
+            "put the red block on the plate and put the green block in the box",
+            vec![(0, On, 5), (1, In, 6)],
+        ),
+        (
+            "put the blue block in the bowl, then put the bowl in the box",
+            vec![(2, In, 4), (4, In, 6)],
+        ),
+    ];
+    specs
+        .iter()
+        .enumerate()
+        .map(|(i, (text, g))| make(s, i, text, &scene, g, Layout::Free))
+        .collect()
+}
+
+/// Find a task (any suite) by its exact instruction (case- and space-insensitive).
+pub fn find_task(instruction: &str) -> Option<Task> {
+    let norm = |s: &str| {
+        s.split_whitespace()
+            .collect::<Vec<_>>()
+            .join(" ")
+            .to_lowercase()
+    };
+    let want = norm(instruction);
+    Suite::ALL
+        .into_iter()
+        .flat_map(|s| s.tasks())
+        .find(|t| norm(&t.instruction) == want)
+}

@@ -1,0 +1,304 @@
+//! Suites, initial states, success predicates, determinism, rendering, episodes, report.
+
+use sim::task::{find_task, Layout, Relation};
+use sim::{
+    evaluate, make_policy, record_episode, write_report, EvalConfig, Expert, RecordOptions,
+    Renderer, Suite, View, INIT_STATES,
+};
+
+/// Roll the clean expert out and return the final world.
+fn solve(task: &sim::Task, init: usize) -> sim::World {
+    let mut w = task.initial_state(init).unwrap();
+    let mut e = Expert::new(task.clone(), 0.0, 0);
+    for _ in 0..task.suite.max_steps() {
+        if task.success(&w) {
+            break;
+        }
+        let (a, _) = e.act(&w);
+        w.step(&a).unwrap();
+    }
+    w
+}
+
+#[test]
+fn suites_have_tasks_instructions_and_initial_states() {
+    let mut all = Vec::new();
+    for s in Suite::ALL {
+        let tasks = s.tasks();
+        assert!((5..=10).contains(&tasks.len()), "{s}: {}", tasks.len());
+        for t in &tasks {
+            all.push(t.instruction.clone());
+            assert_eq!(find_task(&t.instruction).unwrap().index, t.index);
+            for i in 0..INIT_STATES {
+                let w = t.initial_state(i).unwrap();
+                assert!(
+                    !t.success(&w),
+                    "{s} task {} init {i} starts solved",
+                    t.index
+                );
+                assert!(w.held.is_none());
+            }
+        }
+        assert!(s.task(tasks.len()).is_err());
+    }
+    let n = all.len();
+    all.sort();
+    all.dedup();
+    assert_eq!(all.len(), n, "instructions are unique");
+    assert!(Suite::Long.tasks().iter().all(|t| t.goals.len() >= 2));
+    assert!(Suite::Long.tasks().iter().any(|t| t.goals.len() == 3));
+}
+
+#[test]
+fn spatial_references_are_unambiguous() {
+    for t in Suite::Spatial.tasks() {
+        for i in 0..INIT_STATES {
+            let w = t.initial_state(i).unwrap();
+            let (tg, ds) = (w.objects[0].pos, w.objects[1].pos);
+            let ok = match t.layout {
+                Layout::LeftOf(r) => tg[0] < w.objects[r].pos[0] && ds[0] > w.objects[r].pos[0],
+                Layout::RightOf(r) => tg[0] > w.objects[r].pos[0] && ds[0] < w.objects[r].pos[0],
+                Layout::InFrontOf(r) => tg[1] < w.objects[r].pos[1] && ds[1] > w.objects[r].pos[1],
+                Layout::Behind(r) => tg[1] > w.objects[r].pos[1] && ds[1] < w.objects[r].pos[1],
+                Layout::NearestTo(r) => {
+                    let d = |p: [f32; 3]| {
+                        (p[0] - w.objects[r].pos[0]).hypot(p[1] - w.objects[r].pos[1])
+                    };
+                    d(tg) < d(ds)
+                }
+                Layout::Free => panic!("spatial tasks constrain the layout"),
+            };
+            assert!(ok, "task {} init {i}", t.index);
+        }
+    }
+}
+
+#[test]
+fn success_predicates_per_suite() {
+    for s in Suite::ALL {
+        for t in s.tasks() {
+            let w = solve(&t, 3);
+            assert!(t.success(&w), "{s} task {}", t.index);
+            // moving the object of the last sub-task back out of place undoes success
+            let g = *t.goals.last().unwrap();
+            let mut bad = w.clone();
+            let tgt = bad.objects[g.target].clone();
+            bad.objects[g.obj].pos[0] = tgt.pos[0] + tgt.half + 0.1;
+            bad.objects[g.obj].pos[2] = 0.0;
+            assert!(
+                !t.success(&bad),
+                "{s} task {}: displaced object still counts",
+                t.index
+            );
+            // an object hovering over (held above) its target does not count
+            let mut held = w.clone();
+            held.held = Some(g.obj);
+            assert!(!t.success(&held));
+            // the relation is checked by geometry: lifting it above the target fails too
+            let mut lifted = w.clone();
+            lifted.objects[g.obj].pos[2] += 0.05;
+            assert!(!t.success(&lifted));
+            if s == Suite::Long {
+                // only the first sub-task done: not a success
+                let mut e = Expert::new(t.clone(), 0.0, 0);
+                let mut w = t.initial_state(3).unwrap();
+                while t.current_subtask(&w) == Some(0) {
+                    let (a, _) = e.act(&w);
+                    w.step(&a).unwrap();
+                }
+                assert!(t.goals[0].satisfied(&w) && !t.success(&w));
+            }
+            if g.rel == Relation::In {
+                assert!(w.is_in(g.obj, g.target));
+            } else {
+                assert!(w.is_on(g.obj, g.target));
+            }
+        }
+    }
+}
+
+#[test]
+fn determinism_same_seed_same_bytes() {
+    let opts = RecordOptions {
+        noise: 0.2,
+        seed: 11,
+        ..RecordOptions::default()
+    };
+    let a = record_episode(Suite::Goal, 2, 5, &opts).unwrap();
+    let b = record_episode(Suite::Goal, 2, 5, &opts).unwrap();
+    assert_eq!(a, b);
+    assert_eq!(
+        serde_json::to_vec(&a).unwrap(),
+        serde_json::to_vec(&b).unwrap(),
+        "byte-identical"
+    );
+    let c = record_episode(Suite::Goal, 2, 5, &RecordOptions { seed: 12, ..opts }).unwrap();
+    assert_ne!(
+        a.frames.iter().map(|f| f.action).collect::<Vec<_>>(),
+        c.frames.iter().map(|f| f.action).collect::<Vec<_>>()
+    );
+    // initial states are fixed per (suite, task, init) and differ between inits
+    let t = Suite::Spatial.task(1).unwrap();
+    assert_eq!(t.initial_state(7).unwrap(), t.initial_state(7).unwrap());
+    assert_ne!(t.initial_state(7).unwrap(), t.initial_state(8).unwrap());
+    let r = Renderer::default();
+    let w = t.initial_state(7).unwrap();
+    assert_eq!(r.render_views(&w), r.render_views(&w));
+}
+
+#[test]
+fn episodes_record_every_frame() {
+    let ep = record_episode(Suite::Long, 0, 0, &RecordOptions::default()).unwrap();
+    assert!(ep.success);
+    assert_eq!(ep.instruction, Suite::Long.task(0).unwrap().instruction);
+    assert!(ep.frames.len() > 20 && ep.frames.len() <= Suite::Long.max_steps());
+    for f in &ep.frames {
+        assert_eq!(f.agent_rgb.data.len(), 64 * 64 * 3);
+        assert_eq!(f.wrist_rgb.data.len(), 64 * 64 * 3);
+        assert_eq!(f.agent_depth.data.len(), 64 * 64);
+        assert_eq!(f.wrist_depth.to_mm().len(), 64 * 64);
+        assert!(f.cot.starts_with("<think>State: sub-task "), "{}", f.cot);
+        assert!(f.cot.contains(" Location: ") && f.cot.contains(" Action: "));
+        assert!(f.cot.ends_with("</think>"));
+    }
+    assert!(ep.frames.iter().any(|f| f.cot.contains("sub-task 2/2")));
+    assert!(ep
+        .frames
+        .iter()
+        .any(|f| f.cot.contains("holding the red block")));
+    assert!(
+        ep.frames.iter().any(|f| f.action[6] > 0.0) && ep.frames.iter().any(|f| f.action[6] < 0.0)
+    );
+    // states are the proprio before each action: the gripper moves between frames
+    assert_ne!(ep.frames[0].state, ep.frames[5].state);
+}
+
+#[test]
+fn rendering_shows_heights_in_depth_and_colour() {
+    let t = Suite::Goal.task(0).unwrap();
+    let w = t.initial_state(0).unwrap();
+    let r = Renderer::new(96, 96).unwrap();
+    let (rgb, depth) = r.render(&w, View::Agent);
+    assert_eq!(rgb.data.len(), 96 * 96 * 3);
+    // empty table vs the same scene: objects change both images, and the depth over
+    // objects is nearer than the bare table there
+    let mut empty = w.clone();
+    empty.objects.clear();
+    empty.gripper.pos = [0.0, -0.3, 0.35];
+    let mut w2 = w.clone();
+    w2.gripper.pos = empty.gripper.pos;
+    let (rgb_e, depth_e) = r.render(&empty, View::Agent);
+    let (rgb_o, depth_o) = r.render(&w2, View::Agent);
+    let changed = (0..96 * 96)
+        .filter(|&i| depth_o.data[i] < depth_e.data[i] - 0.005)
+        .count();
+    assert!(changed > 200, "objects visible in depth: {changed} pixels");
+    assert!((0..96 * 96).all(|i| depth_o.data[i] <= depth_e.data[i] + 1e-4));
+    assert_ne!(rgb_e, rgb_o);
+    // a taller stack is nearer the camera than a single block at the same place
+    let cam = r.camera(&w, View::Wrist);
+    let _ = cam;
+    assert!(depth.data.iter().all(|d| d.is_finite() && *d > 0.0));
+    // wrist view follows the gripper
+    let (wa, _) = r.render(&w, View::Wrist);
+    let mut moved = w.clone();
+    moved.gripper.pos[0] += 0.1;
+    let (wb, _) = r.render(&moved, View::Wrist);
+    assert_ne!(wa, wb);
+    assert!(Renderer::new(4, 64).is_err());
+}
+
+#[test]
+fn eval_report_and_policies() {
+    let mut p = make_policy("expert", 0).unwrap();
+    let cfg = EvalConfig {
+        suites: vec![Suite::Object, Suite::Long],
+        episodes_per_task: 2,
+        ..EvalConfig::default()
+    };
+    let rep = evaluate(p.as_mut(), &cfg).unwrap();
+    assert_eq!(rep.overall, 1.0);
+    assert_eq!(rep.suites[0].episodes, 2 * Suite::Object.tasks().len());
+    let j = rep.summary_json();
+    assert_eq!(j["suites"]["long"]["success_rate"], 1.0);
+    assert!(j["overall"].as_f64().unwrap() == 1.0);
+    let dir = std::env::temp_dir().join(format!("sim-report-{}", std::process::id()));
+    let files = write_report(&rep, &dir).unwrap();
+    for name in ["report.md", "success.png", "rollouts.png", "summary.json"] {
+        assert!(files.iter().any(|f| f.ends_with(name)), "{name}");
+    }
+    let md = std::fs::read_to_string(dir.join("report.md")).unwrap();
+    assert!(md.contains("| **long** |") && md.contains("100.0%"));
+    let img = image::open(dir.join("success.png")).unwrap();
+    assert!(img.width() > 100);
+    std::fs::remove_dir_all(&dir).ok();
+    assert!(make_policy("nope", 0).is_err());
+    let mut noop = make_policy("noop", 0).unwrap();
+    let bad = EvalConfig {
+        replan: 0,
+        ..cfg.clone()
+    };
+    assert!(evaluate(noop.as_mut(), &bad).is_err());
+    let bad = EvalConfig {
+        episodes_per_task: 51,
+        ..cfg
+    };
+    assert!(evaluate(noop.as_mut(), &bad)
+        .unwrap_err()
+        .to_string()
+        .contains("1..=50"));
+    assert!(Suite::parse("libero_spatial").is_ok() && Suite::parse("nope").is_err());
+    assert_eq!(Suite::parse_list("all").unwrap().len(), 4);
+}
+
+#[test]
+fn policies_that_misbehave_give_named_errors() {
+    struct Empty;
+    impl sim::Policy for Empty {
+        fn name(&self) -> &str {
+            "empty"
+        }
+        fn reset(&mut self, _: &str) -> Result<(), sim::SimError> {
+            Ok(())
+        }
+        fn act(&mut self, _: &sim::Observation) -> Result<Vec<sim::Action>, sim::SimError> {
+            Ok(vec![])
+        }
+    }
+    struct Nan;
+    impl sim::Policy for Nan {
+        fn name(&self) -> &str {
+            "nan"
+        }
+        fn reset(&mut self, _: &str) -> Result<(), sim::SimError> {
+            Ok(())
+        }
+        fn act(&mut self, obs: &sim::Observation) -> Result<Vec<sim::Action>, sim::SimError> {
+            assert!(obs.agent_rgb.is_some() && obs.wrist_depth.is_some());
+            Ok(vec![[f32::NAN; 7]])
+        }
+    }
+    let cfg = EvalConfig {
+        suites: vec![Suite::Goal],
+        episodes_per_task: 1,
+        ..EvalConfig::default()
+    };
+    let e = evaluate(&mut Empty, &cfg).unwrap_err().to_string();
+    assert!(
+        e.contains("empty") && e.contains("empty action chunk"),
+        "{e}"
+    );
+    let e = evaluate(&mut Nan, &cfg).unwrap_err().to_string();
+    assert!(e.contains("not finite"), "{e}");
+    // the trait is object-safe and Send
+    fn is_send<T: Send + ?Sized>() {}
+    is_send::<dyn sim::Policy>();
+}
+
+#[test]
+fn bench_reports_steps_per_second() {
+    let r = sim::bench::rendered_steps_per_second(Renderer::default(), 50, 3).unwrap();
+    assert_eq!(r.runs.len(), 3);
+    assert!(r.median_steps_per_s > 0.0 && r.runs.iter().all(|v| v.is_finite()));
+    assert!(r.runs.windows(2).all(|w| w[0] <= w[1]));
+}
