@@ -1,1 +1,12 @@
-//! The training loop. Arrives with issue 6.
+//! Training DualCoT-VLA: AdamW with parameter groups and checkpointable state ([`optim`]),
+//! warmup + cosine schedule ([`schedule`]), atomic checkpoints with exact resume
+//! ([`checkpoint`]), JSONL metrics ([`metrics`]) and the step itself ([`step`]).
+
+pub mod checkpoint;
+pub mod error;
+pub mod metrics;
+pub mod optim;
+pub mod schedule;
+pub mod step;
+
+pub use error::{Result, TrainError};

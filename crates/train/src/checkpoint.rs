@@ -1,0 +1,137 @@
+//! Training checkpoints: `<out>/checkpoints/step-NNNNNNNN/` holding the trainable policy weights
+//! (`policy.safetensors`, no teacher or aux-LM weights), `policy_config.json`,
+//! `optimizer.safetensors` (AdamW moments) and `trainer_state.json` (step, extra state). A
+//! checkpoint is written into `step-N.tmp/` and renamed when complete, so a crash mid-write leaves
+//! no directory that looks finished; only the newest `keep` checkpoints are kept.
+
+use crate::optim::AdamW;
+use crate::{Result, TrainError};
+use models::checkpoint::{read_safetensors, save_safetensors, write_atomic, Weights};
+use std::path::{Path, PathBuf};
+use tch::nn::VarStore;
+
+pub const POLICY_WEIGHTS: &str = "policy.safetensors";
+pub const POLICY_CONFIG: &str = "policy_config.json";
+pub const OPTIMIZER: &str = "optimizer.safetensors";
+pub const TRAINER_STATE: &str = "trainer_state.json";
+
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainerState {
+    pub step: u64,
+    /// Anything else the loop needs to continue exactly (epoch, NaN count, ...).
+    #[serde(default)]
+    pub extra: serde_json::Value,
+}
+
+pub struct Checkpointer {
+    dir: PathBuf,
+    keep: usize,
+}
+
+impl Checkpointer {
+    pub fn new(out: &Path, keep: usize) -> Self {
+        Self {
+            dir: out.join("checkpoints"),
+            keep: keep.max(1),
+        }
+    }
+
+    pub fn dir_for(&self, step: u64) -> PathBuf {
+        self.dir.join(format!("step-{step:08}"))
+    }
+
+    /// Writes one checkpoint; returns its directory.
+    pub fn save(
+        &self,
+        vs: &VarStore,
+        config: &serde_json::Value,
+        optimizer: &AdamW,
+        state: &TrainerState,
+    ) -> Result<PathBuf> {
+        let final_dir = self.dir_for(state.step);
+        let tmp = self.dir.join(format!("step-{:08}.tmp", state.step));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+        let mut vars: Vec<(String, tch::Tensor)> = vs.variables().into_iter().collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let named: Vec<(&str, &tch::Tensor)> = vars.iter().map(|(k, t)| (k.as_str(), t)).collect();
+        save_safetensors(&tmp.join(POLICY_WEIGHTS), &named, None)?;
+        let opt_state = optimizer.state();
+        let named: Vec<(&str, &tch::Tensor)> =
+            opt_state.iter().map(|(k, t)| (k.as_str(), t)).collect();
+        save_safetensors(&tmp.join(OPTIMIZER), &named, None)?;
+        let json = |v: &serde_json::Value| serde_json::to_string_pretty(v).unwrap_or_default();
+        write_atomic(&tmp.join(POLICY_CONFIG), json(config).as_bytes())?;
+        let state_json =
+            serde_json::to_value(state).map_err(|e| TrainError::Input(e.to_string()))?;
+        write_atomic(&tmp.join(TRAINER_STATE), json(&state_json).as_bytes())?;
+        let _ = std::fs::remove_dir_all(&final_dir);
+        std::fs::rename(&tmp, &final_dir).map_err(|e| TrainError::io(&final_dir, e))?;
+        self.prune()?;
+        Ok(final_dir)
+    }
+
+    /// Finished checkpoints, oldest first.
+    pub fn list(&self) -> Result<Vec<(u64, PathBuf)>> {
+        let mut out = Vec::new();
+        let entries = match std::fs::read_dir(&self.dir) {
+            Ok(e) => e,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
+            Err(e) => return Err(TrainError::io(&self.dir, e)),
+        };
+        for entry in entries {
+            let path = entry.map_err(|e| TrainError::io(&self.dir, e))?.path();
+            let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
+            if let Some(step) = name
+                .strip_prefix("step-")
+                .and_then(|s| s.parse::<u64>().ok())
+            {
+                if path.join(TRAINER_STATE).is_file() {
+                    out.push((step, path));
+                }
+            }
+        }
+        out.sort();
+        Ok(out)
+    }
+
+    pub fn latest(&self) -> Result<Option<PathBuf>> {
+        Ok(self.list()?.pop().map(|(_, p)| p))
+    }
+
+    fn prune(&self) -> Result<()> {
+        let all = self.list()?;
+        for (_, path) in all.iter().take(all.len().saturating_sub(self.keep)) {
+            std::fs::remove_dir_all(path).map_err(|e| TrainError::io(path, e))?;
+        }
+        // leftovers of interrupted writes
+        if let Ok(entries) = std::fs::read_dir(&self.dir) {
+            for entry in entries.flatten() {
+                let path = entry.path();
+                if path.extension().is_some_and(|e| e == "tmp") {
+                    let _ = std::fs::remove_dir_all(&path);
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Restores weights, optimizer moments and trainer state from a checkpoint directory.
+pub fn restore(dir: &Path, vs: &VarStore, optimizer: &mut AdamW) -> Result<TrainerState> {
+    let state_path = dir.join(TRAINER_STATE);
+    let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
+    let state: TrainerState = serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
+        path: state_path.clone(),
+        message: e.to_string(),
+    })?;
+    Weights::open(&dir.join(POLICY_WEIGHTS))?.load_into(vs, "", |_| vec![])?;
+    let moments = read_safetensors(&dir.join(OPTIMIZER))?;
+    optimizer
+        .load_state(&moments, state.step)
+        .map_err(|e| TrainError::Checkpoint {
+            path: dir.join(OPTIMIZER),
+            message: e.to_string(),
+        })?;
+    Ok(state)
+}

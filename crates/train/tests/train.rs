@@ -1,0 +1,349 @@
+//! The training machinery: our AdamW against libtorch's, parameter groups and freezing, grad
+//! clipping, checkpoints (atomic, keep-last-K) and an interrupted-then-resumed run that equals
+//! the uninterrupted one, step for step.
+
+use models::processor::ImageProcessor;
+use models::prompt::Tokenizer;
+use models::qwen3_vl::Qwen3VlConfig;
+use policy::action_head::DitConfig;
+use policy::linguistic_cot::AuxDecoder;
+use policy::sequence::PromptTokens;
+use policy::{DualCotPolicy, ImageInput, Observation, PolicyConfig, Targets};
+use std::path::PathBuf;
+use tch::nn::OptimizerConfig;
+use tch::{Device, Kind, Tensor};
+use train::checkpoint::{restore, Checkpointer, TrainerState};
+use train::optim::{AdamW, AdamWConfig, GroupConfig};
+use train::schedule::Schedule;
+use train::step::{policy_parameters, train_step, StepConfig};
+
+static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn fixtures() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../fixtures"))
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+#[test]
+fn adamw_matches_libtorch() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    tch::manual_seed(0);
+    let init = Tensor::randn([5, 4], (Kind::Float, Device::Cpu));
+    let target = Tensor::randn([5, 4], (Kind::Float, Device::Cpu));
+    let ours_p = init.copy().set_requires_grad(true);
+    let mut ours = AdamW::new(
+        vec![("w".into(), ours_p.shallow_clone(), 0)],
+        AdamWConfig {
+            beta1: 0.9,
+            beta2: 0.95,
+            eps: 1e-8,
+            groups: vec![GroupConfig {
+                lr: 0.01,
+                weight_decay: 0.1,
+            }],
+        },
+    )
+    .unwrap();
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let theirs_p = vs.root().var_copy("w", &init);
+    let mut theirs = tch::nn::AdamW {
+        beta1: 0.9,
+        beta2: 0.95,
+        wd: 0.1,
+        eps: 1e-8,
+        amsgrad: false,
+    }
+    .build(&vs, 0.01)
+    .unwrap();
+    for _ in 0..6 {
+        ours.zero_grad();
+        (&ours_p - &target).square().sum(Kind::Float).backward();
+        ours.step(1.0).unwrap();
+        theirs.backward_step(&(&theirs_p - &target).square().sum(Kind::Float));
+    }
+    let d = (&ours_p - &theirs_p).abs().max().double_value(&[]);
+    println!("ours vs libtorch AdamW after 6 steps: max |Δ| {d:e}");
+    assert!(d < 1e-6, "max |Δ| {d}");
+}
+
+#[test]
+fn groups_frozen_parameters_and_clipping() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let a = Tensor::ones([3, 3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+    let b = Tensor::ones([3, 3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+    let frozen = Tensor::ones([3, 3], (Kind::Float, Device::Cpu));
+    let cfg = AdamWConfig {
+        beta1: 0.9,
+        beta2: 0.95,
+        eps: 1e-8,
+        groups: vec![
+            GroupConfig {
+                lr: 0.0,
+                weight_decay: 0.0,
+            },
+            GroupConfig {
+                lr: 0.1,
+                weight_decay: 0.0,
+            },
+        ],
+    };
+    let mut opt = AdamW::new(
+        vec![
+            ("a".into(), a.shallow_clone(), 0),
+            ("b".into(), b.shallow_clone(), 1),
+            ("frozen".into(), frozen, 1),
+        ],
+        cfg.clone(),
+    )
+    .unwrap();
+    assert_eq!(
+        opt.names().collect::<Vec<_>>(),
+        ["a", "b"],
+        "frozen parameters are not optimised"
+    );
+    (&a * 3.0 + &b * 4.0).sum(Kind::Float).backward();
+    let norm = opt.clip_grad_norm(Some(1.0)).unwrap();
+    assert!(
+        (norm - 15.0).abs() < 1e-9,
+        "norm before clipping: sqrt(9·9 + 9·16) = 15, got {norm}"
+    );
+    assert!(
+        (opt.clip_grad_norm(None).unwrap() - 1.0).abs() < 1e-5,
+        "clipped to 1"
+    );
+    opt.step(1.0).unwrap();
+    assert!(
+        a.equal(&Tensor::ones([3, 3], (Kind::Float, Device::Cpu))),
+        "group 0 has lr 0"
+    );
+    assert!(b.double_value(&[0, 0]) < 1.0, "group 1 moved");
+    let bad = AdamW::new(
+        vec![(
+            "c".into(),
+            Tensor::ones([1], (Kind::Float, Device::Cpu)).set_requires_grad(true),
+            5,
+        )],
+        cfg,
+    );
+    assert!(bad.err().unwrap().to_string().contains("group 5"));
+}
+
+struct Setup {
+    policy: DualCotPolicy,
+    aux: AuxDecoder,
+    obs: Vec<Observation>,
+    targets: Targets,
+}
+
+fn setup(seed: i64) -> Setup {
+    let dir = fixtures().join("qwen3vl_tiny");
+    let vlm_cfg = Qwen3VlConfig::from_file(&dir.join("config.json")).unwrap();
+    let tok = Tokenizer::from_file(&dir.join("tokenizer.json")).unwrap();
+    let mut cfg = PolicyConfig::libero(DitConfig::preset("tiny").unwrap(), (16, 16), 64);
+    cfg.visual_cot_heads = 2;
+    cfg.horizon = 4;
+    tch::manual_seed(seed);
+    let policy = DualCotPolicy::new(
+        &vlm_cfg,
+        PromptTokens::from_tokenizer(&tok).unwrap(),
+        cfg,
+        Device::Cpu,
+    )
+    .unwrap();
+    policy.load_vlm(&dir).unwrap();
+    let aux = AuxDecoder::from_pretrained(&fixtures().join("qwen3_tiny"), Device::Cpu, Kind::Float)
+        .unwrap();
+    let processor = ImageProcessor::from_file(dir.join("preprocessor_config.json")).unwrap();
+    // data does not depend on the seed above
+    let obs: Vec<Observation> = (0..2u8)
+        .map(|i| {
+            let img = image::RgbImage::from_fn(64, 64, |x, y| {
+                image::Rgb([x as u8 * 3, y as u8 * 3, 50 * i])
+            });
+            let p = processor.preprocess(&img).unwrap();
+            Observation {
+                images: vec![ImageInput {
+                    pixel_values: p.pixel_values,
+                    grid: p.grid_thw,
+                }],
+                instruction_ids: tok
+                    .encode(if i == 0 {
+                        "pick up the block"
+                    } else {
+                        "open the drawer now"
+                    })
+                    .unwrap(),
+                state: Some(Tensor::from_slice(&[0.1f32 * f32::from(i); 8])),
+            }
+        })
+        .collect();
+    let cot: Vec<i64> = tok.encode("<think>grasp it</think>").unwrap();
+    let t = cot.len() as i64;
+    let targets = Targets {
+        actions: Tensor::arange(2 * 4 * 7, (Kind::Float, Device::Cpu)).view([2, 4, 7]) / 56.0,
+        action_mask: Tensor::ones([2, 4], (Kind::Int64, Device::Cpu)),
+        cot_ids: Tensor::from_slice(&[cot.clone(), cot].concat()).view([2, t]),
+        cot_mask: Tensor::ones([2, t], (Kind::Int64, Device::Cpu)),
+        teacher_features: Some(
+            Tensor::arange(2 * 16 * 16, (Kind::Float, Device::Cpu))
+                .view([2, 16, 16])
+                .sin(),
+        ),
+    };
+    Setup {
+        policy,
+        aux,
+        obs,
+        targets,
+    }
+}
+
+fn optimizer(policy: &DualCotPolicy) -> AdamW {
+    AdamW::new(policy_parameters(policy), AdamWConfig::uniform(1e-3, 3)).unwrap()
+}
+
+const SCHEDULE: Schedule = Schedule {
+    warmup_steps: 2,
+    total_steps: 8,
+    floor: 0.1,
+};
+const STEP: StepConfig = StepConfig {
+    seed: 7,
+    max_grad_norm: Some(1.0),
+};
+
+fn run(s: &Setup, opt: &mut AdamW, steps: std::ops::Range<u64>) -> Vec<f64> {
+    steps
+        .map(|k| {
+            let r = train_step(
+                &s.policy,
+                opt,
+                &SCHEDULE,
+                &STEP,
+                k,
+                &[(&s.obs[..], &s.targets)],
+                Some(&s.aux),
+            )
+            .unwrap();
+            assert!(!r.skipped);
+            r.loss
+        })
+        .collect()
+}
+
+#[test]
+fn resumed_run_equals_uninterrupted_run() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let out = scratch("resume");
+    let ckpt = Checkpointer::new(&out, 2);
+    // uninterrupted: 6 steps
+    let a = setup(1);
+    let mut opt_a = optimizer(&a.policy);
+    let full = run(&a, &mut opt_a, 0..6);
+    // interrupted after 3 steps, checkpointed ...
+    let b = setup(1);
+    let mut opt_b = optimizer(&b.policy);
+    let first = run(&b, &mut opt_b, 0..3);
+    assert_eq!(first, full[..3]);
+    let config = serde_json::to_value(&b.policy.config).unwrap();
+    ckpt.save(
+        &b.policy.vs,
+        &config,
+        &opt_b,
+        &TrainerState {
+            step: 3,
+            extra: serde_json::json!({}),
+        },
+    )
+    .unwrap();
+    drop(b);
+    // ... and resumed into a policy built from a different seed: everything comes from disk
+    let c = setup(99);
+    let mut opt_c = optimizer(&c.policy);
+    let state = restore(&ckpt.latest().unwrap().unwrap(), &c.policy.vs, &mut opt_c).unwrap();
+    assert_eq!(state.step, 3);
+    let rest = run(&c, &mut opt_c, state.step..6);
+    println!("uninterrupted {full:?}\nresumed tail  {rest:?}");
+    assert_eq!(
+        rest,
+        full[3..],
+        "the resumed run must repeat the uninterrupted losses exactly"
+    );
+}
+
+#[test]
+fn checkpoints_are_atomic_and_pruned() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let out = scratch("ckpt");
+    let s = setup(2);
+    let opt = optimizer(&s.policy);
+    let ckpt = Checkpointer::new(&out, 2);
+    let config = serde_json::json!({"note": "test"});
+    // an interrupted write leaves only a .tmp directory, which is never taken for a checkpoint
+    std::fs::create_dir_all(out.join("checkpoints/step-00000009.tmp")).unwrap();
+    for step in [1, 2, 3] {
+        ckpt.save(
+            &s.policy.vs,
+            &config,
+            &opt,
+            &TrainerState {
+                step,
+                extra: serde_json::json!({}),
+            },
+        )
+        .unwrap();
+    }
+    let steps: Vec<u64> = ckpt.list().unwrap().into_iter().map(|(s, _)| s).collect();
+    assert_eq!(steps, [2, 3], "keep the last 2");
+    assert!(
+        !out.join("checkpoints/step-00000009.tmp").exists(),
+        "leftovers removed"
+    );
+    let latest = ckpt.latest().unwrap().unwrap();
+    for f in [
+        "policy.safetensors",
+        "optimizer.safetensors",
+        "policy_config.json",
+        "trainer_state.json",
+    ] {
+        assert!(latest.join(f).is_file(), "{f}");
+    }
+    // the checkpoint holds the policy's own weights only (no aux LM / teacher)
+    let keys = models::checkpoint::read_safetensors(&latest.join("policy.safetensors")).unwrap();
+    assert!(keys
+        .keys()
+        .all(|k| k.starts_with("vlm.") || k.starts_with("cot.") || k.starts_with("action_head.")));
+    assert_eq!(keys.len(), s.policy.vs.variables().len());
+}
+
+#[test]
+fn nan_loss_skips_the_step_and_keeps_the_weights() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let mut s = setup(3);
+    let mut opt = optimizer(&s.policy);
+    s.targets.actions = Tensor::full([2, 4, 7], f64::NAN, (Kind::Float, Device::Cpu));
+    let before: Vec<Tensor> = policy_parameters(&s.policy)
+        .into_iter()
+        .map(|(_, t, _)| t.copy())
+        .collect();
+    let r = train_step(
+        &s.policy,
+        &mut opt,
+        &SCHEDULE,
+        &STEP,
+        0,
+        &[(&s.obs[..], &s.targets)],
+        Some(&s.aux),
+    )
+    .unwrap();
+    assert!(r.skipped && r.loss.is_nan());
+    assert_eq!(opt.step, 0, "no update counted");
+    for ((name, t, _), b) in policy_parameters(&s.policy).into_iter().zip(before) {
+        assert!(t.equal(&b), "{name} changed on a skipped step");
+    }
+}
