@@ -150,3 +150,56 @@ impl Teacher for PooledProjectionTeacher {
             .f_tanh()?)
     }
 }
+
+/// The simulator's depth as the teacher (when no Depth Anything 3 weights are available): the
+/// depth map cut into `patch × patch` tiles, each flattened — F ∈ R^{(H/p)(W/p) × p²}, in metres.
+pub struct DepthPatchTeacher {
+    patch: i64,
+    height: i64,
+    width: i64,
+}
+
+impl DepthPatchTeacher {
+    pub fn new(height: i64, width: i64, patch: i64) -> Result<Self> {
+        if patch <= 0 || height % patch != 0 || width % patch != 0 {
+            return Err(PolicyError::config(
+                "teacher patch",
+                format!("{patch} must divide the depth map size {height}x{width}"),
+            ));
+        }
+        Ok(Self {
+            patch,
+            height,
+            width,
+        })
+    }
+}
+
+impl Teacher for DepthPatchTeacher {
+    fn dims(&self) -> (i64, i64) {
+        (
+            (self.height / self.patch) * (self.width / self.patch),
+            self.patch * self.patch,
+        )
+    }
+
+    fn features(&self, depth: &Tensor) -> Result<Tensor> {
+        let _guard = tch::no_grad_guard();
+        if depth.size() != [1, self.height, self.width] {
+            return Err(PolicyError::input(format!(
+                "depth teacher expects [1, {}, {}], got {:?}",
+                self.height,
+                self.width,
+                depth.size()
+            )));
+        }
+        let p = self.patch;
+        let tiles = depth.f_to_kind(Kind::Float)?.f_unsqueeze(0)?.f_im2col(
+            [p, p],
+            [1, 1],
+            [0, 0],
+            [p, p],
+        )?; // [1, p², P]
+        Ok(tiles.f_squeeze_dim(0)?.f_transpose(0, 1)?.f_contiguous()?)
+    }
+}

@@ -487,3 +487,22 @@ fn inference_paths_run() {
     obs[0].state = None;
     assert!(policy.predict(&obs).is_err());
 }
+
+#[test]
+fn depth_patch_teacher_tiles_the_depth_map() {
+    use policy::visual_cot::DepthPatchTeacher;
+    let t = DepthPatchTeacher::new(4, 6, 2).unwrap();
+    assert_eq!(t.dims(), (6, 4));
+    let depth = Tensor::arange(24, (Kind::Float, Device::Cpu)).view([1, 4, 6]);
+    let f = t.features(&depth).unwrap();
+    assert_eq!(f.size(), [6, 4]);
+    // tile 0 is rows 0-1, cols 0-1; tile 1 is rows 0-1, cols 2-3
+    let row = |i: i64| Vec::<f32>::try_from(f.get(i)).unwrap();
+    assert_eq!(row(0), [0.0, 1.0, 6.0, 7.0]);
+    assert_eq!(row(1), [2.0, 3.0, 8.0, 9.0]);
+    assert_eq!(row(3), [12.0, 13.0, 18.0, 19.0]);
+    assert!(DepthPatchTeacher::new(4, 6, 4).is_err());
+    assert!(t
+        .features(&Tensor::zeros([1, 5, 6], (Kind::Float, Device::Cpu)))
+        .is_err());
+}

@@ -1,7 +1,8 @@
 //! Training DualCoT-VLA: AdamW with parameter groups and checkpointable state ([`optim`]),
 //! warmup + cosine schedule ([`schedule`]), atomic checkpoints with exact resume
-//! ([`checkpoint`]), JSONL metrics ([`metrics`]) and the step itself ([`step`]).
+//! ([`checkpoint`]), dataset samples to policy inputs ([`batch`]), JSONL metrics ([`metrics`]) and the step itself ([`step`]).
 
+pub mod batch;
 pub mod checkpoint;
 pub mod error;
 pub mod metrics;

@@ -1,0 +1,195 @@
+//! The training path end to end on real files: demonstrations recorded by `dualcot sim record`
+//! (a LeRobot v3.0 dataset), the transformers-made tiny Qwen3-VL checkpoint directory and the
+//! tiny Qwen3 aux LM; samples → normalised batches (depth teacher from the recorded depth
+//! camera) → DualCoT loss → AdamW steps. The loss must fall.
+
+use data::dataset::LeRobotDataset;
+use data::loader::{for_each_batch, LoaderConfig};
+use data::normalize::{FeatureStats, NormMode, Normalizer};
+use data::sample::{SampleReader, SampleSchema};
+use models::processor::ImageProcessor;
+use models::prompt::Tokenizer;
+use models::qwen3_vl::Qwen3VlConfig;
+use policy::action_head::DitConfig;
+use policy::linguistic_cot::AuxDecoder;
+use policy::sequence::PromptTokens;
+use policy::visual_cot::{DepthPatchTeacher, Teacher};
+use policy::{DualCotPolicy, PolicyConfig};
+use std::path::PathBuf;
+use std::process::Command;
+use tch::{Device, Kind};
+use train::batch::{BatchBuilder, TeacherInput};
+use train::optim::{AdamW, AdamWConfig};
+use train::schedule::Schedule;
+use train::step::{policy_parameters, train_step, StepConfig};
+
+fn fixtures() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../fixtures"))
+}
+
+#[test]
+fn trains_on_a_recorded_dataset_with_a_tiny_hf_checkpoint() {
+    let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("train-on-sim");
+    let _ = std::fs::remove_dir_all(&root);
+    let status = Command::new(env!("CARGO_BIN_EXE_dualcot"))
+        .args([
+            "sim",
+            "record",
+            "--suite",
+            "goal",
+            "--episodes-per-task",
+            "1",
+            "--out",
+        ])
+        .arg(&root)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let horizon = 4;
+    let schema = SampleSchema {
+        cameras: vec![
+            "observation.images.image".into(),
+            "observation.images.wrist_image".into(),
+            "observation.images.depth".into(),
+        ],
+        horizon,
+        cot: data::cot::CotSource::Text {
+            column: "cot".into(),
+        },
+        ..Default::default()
+    };
+    let reader = SampleReader::new(&ds, schema).unwrap();
+
+    let ckpt = fixtures().join("qwen3vl_tiny");
+    let tok = Tokenizer::from_file(&ckpt.join("tokenizer.json")).unwrap();
+    let stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("meta/stats.json")).unwrap())
+            .unwrap();
+    let action_norm = Normalizer::new(
+        NormMode::MinMax,
+        FeatureStats::from_lerobot(&stats, "action").unwrap(),
+        &[6],
+    )
+    .unwrap();
+    let state_norm = Normalizer::new(
+        NormMode::MeanStd,
+        FeatureStats::from_lerobot(&stats, "observation.state").unwrap(),
+        &[],
+    )
+    .unwrap();
+    let teacher = DepthPatchTeacher::new(64, 64, 16).unwrap();
+    let builder = BatchBuilder {
+        processor: ImageProcessor::from_file(ckpt.join("preprocessor_config.json")).unwrap(),
+        tokenizer: Tokenizer::from_file(&ckpt.join("tokenizer.json")).unwrap(),
+        aux_tokenizer: Tokenizer::from_file(&fixtures().join("qwen3_tiny/tokenizer.json")).unwrap(),
+        cot_end: Some(502),
+        max_cot_tokens: 48,
+        vlm_cameras: 2,
+        transform: Default::default(),
+        state: Some(state_norm),
+        action: action_norm,
+        teacher: TeacherInput::PackedDepth {
+            camera: 2,
+            teacher: DepthPatchTeacher::new(64, 64, 16).unwrap(),
+        },
+        horizon,
+        device: Device::Cpu,
+    };
+
+    let vlm_cfg = Qwen3VlConfig::from_file(&ckpt.join("config.json")).unwrap();
+    let mut cfg = PolicyConfig::libero(DitConfig::preset("tiny").unwrap(), teacher.dims(), 64);
+    cfg.visual_cot_heads = 4;
+    cfg.horizon = horizon as i64;
+    tch::manual_seed(0);
+    let policy = DualCotPolicy::new(
+        &vlm_cfg,
+        PromptTokens::from_tokenizer(&tok).unwrap(),
+        cfg,
+        Device::Cpu,
+    )
+    .unwrap();
+    policy.load_vlm(&ckpt).unwrap();
+    let aux = AuxDecoder::from_pretrained(&fixtures().join("qwen3_tiny"), Device::Cpu, Kind::Float)
+        .unwrap();
+    let mut opt = AdamW::new(policy_parameters(&policy), AdamWConfig::uniform(2e-3, 3)).unwrap();
+    let schedule = Schedule {
+        warmup_steps: 5,
+        total_steps: 200,
+        floor: 0.1,
+    };
+    let step_cfg = StepConfig {
+        seed: 0,
+        max_grad_norm: Some(1.0),
+    };
+
+    // one fixed batch first (must overfit), then a short pass of the shuffled loader
+    let fixed = reader.samples(&[0, 40, 80, 120]).unwrap();
+    let (obs, targets) = builder.build(&fixed).unwrap();
+    assert_eq!(
+        targets.teacher_features.as_ref().unwrap().size(),
+        [4, 16, 256]
+    );
+    assert!(
+        targets.cot_mask.sum(Kind::Int64).int64_value(&[]) > 0,
+        "recorded CoT reaches the batch"
+    );
+    let mut losses = Vec::new();
+    for step in 0..100 {
+        let r = train_step(
+            &policy,
+            &mut opt,
+            &schedule,
+            &step_cfg,
+            step,
+            &[(&obs[..], &targets)],
+            Some(&aux),
+        )
+        .unwrap();
+        assert!(!r.skipped);
+        if step % 25 == 0 || step == 99 {
+            println!(
+                "step {step}: total {:.3}, action {:.3}, visual {:.4}, linguistic {:.3}",
+                r.loss,
+                r.action,
+                r.visual.unwrap(),
+                r.linguistic.unwrap()
+            );
+        }
+        losses.push(r.loss);
+    }
+    let first = losses[..3].iter().sum::<f64>() / 3.0;
+    let last = losses[losses.len() - 3..].iter().sum::<f64>() / 3.0;
+    println!("fixed batch: loss {first:.3} -> {last:.3} over 100 steps");
+    assert!(last < 0.5 * first, "loss fell only from {first} to {last}");
+
+    let loader = LoaderConfig {
+        batch_size: 4,
+        workers: 2,
+        seed: 1,
+        ..Default::default()
+    };
+    let mut step = 100;
+    for_each_batch(&reader, &loader, 0, |i, samples| {
+        if i >= 5 {
+            return Ok(());
+        }
+        let (obs, targets) = builder
+            .build(&samples)
+            .map_err(|e| data::DataError::input(e.to_string()))?;
+        let r = train_step(
+            &policy,
+            &mut opt,
+            &schedule,
+            &step_cfg,
+            step,
+            &[(&obs[..], &targets)],
+            Some(&aux),
+        )
+        .map_err(|e| data::DataError::input(e.to_string()))?;
+        assert!(r.loss.is_finite());
+        step += 1;
+        Ok(())
+    })
+    .unwrap();
+}
