@@ -2,6 +2,7 @@
 //! warmup + cosine schedule ([`schedule`]), atomic checkpoints with exact resume
 //! ([`checkpoint`]), dataset samples to policy inputs ([`batch`]), JSONL metrics ([`metrics`]) and the step itself ([`step`]).
 
+pub mod aux_pretrain;
 pub mod batch;
 pub mod checkpoint;
 pub mod error;

@@ -347,3 +347,58 @@ fn nan_loss_skips_the_step_and_keeps_the_weights() {
         assert!(t.equal(&b), "{name} changed on a skipped step");
     }
 }
+
+#[test]
+fn aux_lm_pretraining_learns_the_cot_corpus_and_round_trips() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    use train::aux_pretrain::{pretrain_aux_lm, save_aux_lm, PretrainConfig};
+    let tok_path = fixtures().join("qwen3_tiny/tokenizer.json");
+    let tok = Tokenizer::from_file(&tok_path).unwrap();
+    let texts: Vec<String> = (0..6)
+        .map(|i| format!("<think>State: sub-task 1/1, gripper open. Location: block {i} left of the bowl. Action: move to block {i}.</think>"))
+        .collect();
+    let cfg = models::presets::qwen3_lm("tiny").unwrap();
+    let pc = PretrainConfig {
+        steps: 150,
+        batch_size: 6,
+        lr: 3e-3,
+        max_tokens: 64,
+        seed: 0,
+    };
+    let (aux, losses) = pretrain_aux_lm(&cfg, &tok, &texts, 502, &pc, Device::Cpu).unwrap();
+    let (first, last) = (losses[0], losses[losses.len() - 1]);
+    println!(
+        "aux LM pretraining: CE {first:.3} -> {last:.3} in {} steps",
+        losses.len()
+    );
+    assert!(last < 0.25 * first, "CE fell only from {first} to {last}");
+    assert!(
+        aux.vs.variables().values().all(|t| !t.requires_grad()),
+        "frozen after pretraining"
+    );
+    let dir = scratch("aux-lm");
+    save_aux_lm(&aux, &cfg, &tok_path, &dir).unwrap();
+    let reloaded = AuxDecoder::from_pretrained(&dir, Device::Cpu, Kind::Float).unwrap();
+    let ids = Tensor::from_slice(&tok.encode(&texts[0]).unwrap()).unsqueeze(0);
+    let a = aux
+        .lm
+        .logits(
+            &aux.lm
+                .forward_embeds(&aux.lm.embed(&ids).unwrap(), None, None)
+                .unwrap(),
+        )
+        .unwrap();
+    let b = reloaded
+        .lm
+        .logits(
+            &reloaded
+                .lm
+                .forward_embeds(&reloaded.lm.embed(&ids).unwrap(), None, None)
+                .unwrap(),
+        )
+        .unwrap();
+    assert!(
+        a.allclose(&b, 1e-6, 1e-6, false),
+        "saved checkpoint reproduces the model"
+    );
+}
