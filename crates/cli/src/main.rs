@@ -5,6 +5,7 @@ mod bench;
 mod data_cmd;
 mod sim_cmd;
 mod sim_record;
+mod train_cmd;
 mod vlm_forward;
 
 use anyhow::Result;
@@ -25,6 +26,8 @@ struct Cli {
 enum Command {
     /// Run the offline end-to-end job on the embedded defaults.
     Demo(DemoArgs),
+    /// Train a DualCoT-VLA policy on a LeRobot dataset.
+    Train(train_cmd::TrainArgs),
     /// Run a Qwen3-VL checkpoint on one image + prompt and save the tensors.
     VlmForward(vlm_forward::Args),
     /// LeRobot datasets.
@@ -69,6 +72,7 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Demo(args) => demo(&args),
         Command::VlmForward(args) => vlm_forward::run(&args),
+        Command::Train(args) => train_cmd::run(&args),
         Command::Bench { which } => bench::run(which),
         Command::Data { which } => data_cmd::run(which),
         Command::Sim { cmd } => sim_cmd::run(cmd),

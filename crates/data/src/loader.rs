@@ -73,10 +73,36 @@ pub fn for_each_batch(
     epoch: u64,
     mut consume: impl FnMut(usize, Vec<Sample>) -> Result<()>,
 ) -> Result<()> {
-    let batches = epoch_batches(reader.dataset.len(), cfg, epoch);
+    run_epoch(reader, cfg, epoch, 0, |i, b| {
+        consume(i, b).map(|_| Flow::Continue)
+    })
+}
+
+/// Whether the consumer wants more batches.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flow {
+    Continue,
+    Stop,
+}
+
+/// As [`for_each_batch`], starting at batch `start` of the epoch (resuming mid-epoch) and
+/// stopping early when `consume` says so. Batch indices passed to `consume` count from the
+/// start of the epoch.
+pub fn run_epoch(
+    reader: &SampleReader,
+    cfg: &LoaderConfig,
+    epoch: u64,
+    start: usize,
+    mut consume: impl FnMut(usize, Vec<Sample>) -> Result<Flow>,
+) -> Result<()> {
+    let all = epoch_batches(reader.dataset.len(), cfg, epoch);
+    let batches: Vec<Vec<usize>> = all.into_iter().skip(start).collect();
+    let mut consume = move |i: usize, b: Vec<Sample>| consume(start + i, b);
     if cfg.workers == 0 {
         for (i, b) in batches.iter().enumerate() {
-            consume(i, reader.samples(b)?)?;
+            if consume(i, reader.samples(b)?)? == Flow::Stop {
+                break;
+            }
         }
         return Ok(());
     }
@@ -116,7 +142,9 @@ pub fn for_each_batch(
         let mut want = 0;
         while want < batches.len() {
             if let Some(batch) = waiting.remove(&want) {
-                consume(want, batch)?;
+                if consume(want, batch)? == Flow::Stop {
+                    break;
+                }
                 want += 1;
                 consumed.store(want, Ordering::SeqCst);
                 continue;

@@ -48,6 +48,19 @@ impl Checkpointer {
         optimizer: &AdamW,
         state: &TrainerState,
     ) -> Result<PathBuf> {
+        self.save_with(vs, config, optimizer, state, &[])
+    }
+
+    /// As [`Self::save`], with extra files (name, bytes) inside the checkpoint (normalization
+    /// stats, tokenizer reference).
+    pub fn save_with(
+        &self,
+        vs: &VarStore,
+        config: &serde_json::Value,
+        optimizer: &AdamW,
+        state: &TrainerState,
+        extra: &[(&str, &[u8])],
+    ) -> Result<PathBuf> {
         let final_dir = self.dir_for(state.step);
         let tmp = self.dir.join(format!("step-{:08}.tmp", state.step));
         let _ = std::fs::remove_dir_all(&tmp);
@@ -64,6 +77,10 @@ impl Checkpointer {
         write_atomic(&tmp.join(POLICY_CONFIG), json(config).as_bytes())?;
         let state_json =
             serde_json::to_value(state).map_err(|e| TrainError::Input(e.to_string()))?;
+        for (name, bytes) in extra {
+            write_atomic(&tmp.join(name), bytes)?;
+        }
+        // the trainer state goes last: its presence marks a complete checkpoint
         write_atomic(&tmp.join(TRAINER_STATE), json(&state_json).as_bytes())?;
         let _ = std::fs::remove_dir_all(&final_dir);
         std::fs::rename(&tmp, &final_dir).map_err(|e| TrainError::io(&final_dir, e))?;

@@ -5,9 +5,11 @@
 pub mod aux_pretrain;
 pub mod batch;
 pub mod checkpoint;
+pub mod config;
 pub mod error;
 pub mod metrics;
 pub mod optim;
+pub mod run;
 pub mod schedule;
 pub mod step;
 

@@ -1,0 +1,165 @@
+//! `dualcot train` as a process: a run killed with SIGKILL and resumed repeats the losses of an
+//! uninterrupted run after the last checkpoint, and leaves no corrupt checkpoint behind.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn tmp(name: &str) -> PathBuf {
+    let p = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&p);
+    p
+}
+
+fn repo() -> PathBuf {
+    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+}
+
+fn train_cmd(dataset: &Path, out: &Path, resume: bool) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_dualcot"));
+    cmd.current_dir(repo())
+        .args(["train", "--config", "configs/sim_tiny.toml", "--quiet"]);
+    for set in [
+        format!("data.dataset={}", dataset.display()),
+        format!("output.dir={}", out.display()),
+        "optim.steps=40".into(),
+        "optim.batch_size=4".into(),
+        "optim.warmup_steps=2".into(),
+        "model.aux_pretrain_steps=20".into(),
+        "model.repeated_diffusion_steps=1".into(),
+        "output.checkpoint_every=4".into(),
+        "output.log_every=1".into(),
+        "output.keep=2".into(),
+    ] {
+        cmd.args(["--set", &set]);
+    }
+    if resume {
+        cmd.arg("--resume");
+    }
+    cmd
+}
+
+/// Loss per step from metrics.jsonl; a step logged twice (before a kill and after the resume)
+/// keeps its last value.
+fn losses(out: &Path) -> BTreeMap<u64, f64> {
+    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .map(|v| (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap()))
+        .collect()
+}
+
+#[test]
+fn killed_and_resumed_run_matches_the_uninterrupted_one() {
+    let dataset = tmp("train-cli-demos");
+    let status = Command::new(env!("CARGO_BIN_EXE_dualcot"))
+        .args([
+            "sim",
+            "record",
+            "--suite",
+            "goal",
+            "--episodes-per-task",
+            "1",
+            "--out",
+        ])
+        .arg(&dataset)
+        .status()
+        .unwrap();
+    assert!(status.success());
+
+    let straight = tmp("train-cli-straight");
+    let out = train_cmd(&dataset, &straight, false).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let reference = losses(&straight);
+    assert_eq!(reference.len(), 40);
+
+    let killed = tmp("train-cli-killed");
+    let mut child = train_cmd(&dataset, &killed, false)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(300);
+    while !killed
+        .join("checkpoints/step-00000004/trainer_state.json")
+        .is_file()
+    {
+        assert!(Instant::now() < deadline, "no checkpoint appeared");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap(); // SIGKILL
+    let _ = child.wait();
+    let logged_before_kill = losses(&killed).len();
+
+    let out = train_cmd(&dataset, &killed, true).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let resumed_at: u64 = stdout
+        .lines()
+        .find_map(|l| l.split(" at step ").nth(1))
+        .and_then(|s| s.trim().parse().ok())
+        .expect("resume message");
+    println!("killed after {logged_before_kill} logged steps, resumed at step {resumed_at}");
+    let after = losses(&killed);
+    assert_eq!(after.len(), 40, "every step logged after the resume");
+    assert!(
+        resumed_at < 40 && logged_before_kill < 40,
+        "the kill must interrupt the run"
+    );
+    for step in resumed_at..40 {
+        assert_eq!(
+            after[&step], reference[&step],
+            "step {step}: resumed loss differs from the uninterrupted run"
+        );
+    }
+    // every checkpoint left is complete; no temporary directory survives
+    for entry in std::fs::read_dir(killed.join("checkpoints")).unwrap() {
+        let path = entry.unwrap().path();
+        assert!(
+            !path.to_string_lossy().ends_with(".tmp"),
+            "leftover {}",
+            path.display()
+        );
+        for f in [
+            "policy.safetensors",
+            "optimizer.safetensors",
+            "normalization.json",
+            "trainer_state.json",
+        ] {
+            assert!(path.join(f).is_file(), "{} lacks {f}", path.display());
+        }
+    }
+}
+
+#[test]
+fn bad_config_keys_and_overrides_are_named() {
+    let out = Command::new(env!("CARGO_BIN_EXE_dualcot"))
+        .current_dir(repo())
+        .args([
+            "train",
+            "--config",
+            "configs/sim_tiny.toml",
+            "--set",
+            "optim.learning_rate=1",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("learning_rate"), "{err}");
+    let out = Command::new(env!("CARGO_BIN_EXE_dualcot"))
+        .current_dir(repo())
+        .args(["train", "--config", "configs/does-not-exist.toml"])
+        .output()
+        .unwrap();
+    assert!(String::from_utf8_lossy(&out.stderr).contains("does-not-exist.toml"));
+}

@@ -1,0 +1,240 @@
+//! `dualcot train --config run.toml [--set key=value ...]`: the run configuration. Every field is
+//! documented here; unknown keys are an error naming the key.
+
+use crate::{Result, TrainError};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub model: ModelSection,
+    pub data: DataSection,
+    pub optim: OptimSection,
+    pub output: OutputSection,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSection {
+    /// Hugging Face Qwen3-VL checkpoint directory (its config.json, safetensors, tokenizer.json,
+    /// preprocessor_config.json are used).
+    pub vlm: PathBuf,
+    /// Hugging Face Qwen3 checkpoint directory of the frozen aux LM, or `pretrain:<preset>` to
+    /// pretrain that preset on the dataset's CoT first (the demo's path).
+    pub aux_lm: String,
+    /// none | visual | linguistic | both
+    pub cot: String,
+    #[serde(default = "sixteen")]
+    pub visual_queries: i64,
+    #[serde(default = "four")]
+    pub linguistic_queries: i64,
+    /// DiT preset: tiny | dit-b | dit-l
+    pub dit: String,
+    /// Action chunk length H.
+    pub horizon: i64,
+    #[serde(default = "four")]
+    pub euler_steps: i64,
+    #[serde(default = "one")]
+    pub repeated_diffusion_steps: i64,
+    #[serde(default)]
+    pub freeze_vision_tower: bool,
+    /// Teacher of the visual CoT; omitted = none (then `cot` must not include visual).
+    #[serde(default)]
+    pub teacher: Option<TeacherSection>,
+    /// Aux-LM pretraining steps when `aux_lm = "pretrain:..."`.
+    #[serde(default = "pretrain_steps")]
+    pub aux_pretrain_steps: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, tag = "kind", rename_all = "snake_case")]
+pub enum TeacherSection {
+    /// Simulator depth stored as packed 16-bit millimetres in an image feature, tiled in
+    /// `patch × patch` patches.
+    Depth { camera: String, patch: i64 },
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataSection {
+    /// LeRobot dataset root.
+    pub dataset: PathBuf,
+    /// Camera features fed to the VLM, in order.
+    pub cameras: Vec<String>,
+    #[serde(default)]
+    pub state: Option<String>,
+    pub action: String,
+    /// Per-frame CoT text column (frames without CoT just skip L_lin).
+    #[serde(default)]
+    pub cot_column: Option<String>,
+    /// min_max | quantile | mean_std | identity, from the dataset's meta/stats.json.
+    pub normalization: String,
+    /// Action dimensions left unnormalised (e.g. the gripper, as starVLA does on LIBERO).
+    #[serde(default)]
+    pub action_passthrough: Vec<usize>,
+    #[serde(default = "max_cot_tokens")]
+    pub max_cot_tokens: usize,
+    #[serde(default = "two")]
+    pub workers: usize,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimSection {
+    /// Learning rates of the three groups: VLM, queries + projectors, action head.
+    pub lr_vlm: f64,
+    pub lr_cot: f64,
+    pub lr_head: f64,
+    #[serde(default = "wd")]
+    pub weight_decay: f64,
+    #[serde(default = "beta1")]
+    pub beta1: f64,
+    #[serde(default = "beta2")]
+    pub beta2: f64,
+    pub steps: u64,
+    #[serde(default)]
+    pub warmup_steps: u64,
+    /// Final learning rate as a fraction of the peak (cosine decay).
+    #[serde(default = "floor")]
+    pub lr_floor: f64,
+    pub batch_size: usize,
+    #[serde(default = "one_usize")]
+    pub grad_accumulation: usize,
+    #[serde(default)]
+    pub max_grad_norm: Option<f64>,
+    #[serde(default)]
+    pub seed: u64,
+    /// Abort after this many skipped (NaN/Inf) steps.
+    #[serde(default = "nan_abort")]
+    pub max_nan_steps: u64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OutputSection {
+    pub dir: PathBuf,
+    #[serde(default = "hundred")]
+    pub checkpoint_every: u64,
+    #[serde(default = "three")]
+    pub keep: usize,
+    #[serde(default = "ten")]
+    pub log_every: u64,
+}
+
+fn sixteen() -> i64 {
+    16
+}
+fn four() -> i64 {
+    4
+}
+fn one() -> i64 {
+    1
+}
+fn one_usize() -> usize {
+    1
+}
+fn two() -> usize {
+    2
+}
+fn three() -> usize {
+    3
+}
+fn ten() -> u64 {
+    10
+}
+fn hundred() -> u64 {
+    100
+}
+fn pretrain_steps() -> u64 {
+    300
+}
+fn max_cot_tokens() -> usize {
+    96
+}
+fn wd() -> f64 {
+    0.01
+}
+fn beta1() -> f64 {
+    0.9
+}
+fn beta2() -> f64 {
+    0.95
+}
+fn floor() -> f64 {
+    0.1
+}
+fn nan_abort() -> u64 {
+    10
+}
+
+impl TrainConfig {
+    /// Reads `path`, applies `key=value` overrides (dotted keys, TOML values; a bare word is a
+    /// string), and checks the result.
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+        Self::parse(&text, overrides)
+            .map_err(|e| TrainError::Input(format!("{}: {e}", path.display())))
+    }
+
+    pub fn parse(text: &str, overrides: &[String]) -> std::result::Result<Self, String> {
+        let mut value: toml::Value = toml::from_str(text).map_err(|e| e.to_string())?;
+        for item in overrides {
+            let (key, raw) = item
+                .split_once('=')
+                .ok_or_else(|| format!("override `{item}` is not key=value"))?;
+            let parsed: toml::Value = toml::from_str(&format!("v = {raw}"))
+                .ok()
+                .and_then(|t: toml::Table| t.get("v").cloned())
+                .unwrap_or_else(|| toml::Value::String(raw.to_owned()));
+            set_path(&mut value, key, parsed)?;
+        }
+        let cfg: TrainConfig = value
+            .try_into()
+            .map_err(|e: toml::de::Error| e.to_string())?;
+        cfg.check()?;
+        Ok(cfg)
+    }
+
+    fn check(&self) -> std::result::Result<(), String> {
+        let o = &self.optim;
+        if o.steps == 0 || o.batch_size == 0 || o.grad_accumulation == 0 {
+            return Err(
+                "optim.steps, optim.batch_size and optim.grad_accumulation must be positive".into(),
+            );
+        }
+        if self.data.cameras.is_empty() {
+            return Err("data.cameras: at least one camera".into());
+        }
+        if (self.model.cot == "visual" || self.model.cot == "both") && self.model.teacher.is_none()
+        {
+            return Err("model.teacher: the visual CoT needs a teacher".into());
+        }
+        if self.output.checkpoint_every == 0 || self.output.log_every == 0 {
+            return Err("output.checkpoint_every and output.log_every must be positive".into());
+        }
+        Ok(())
+    }
+}
+
+fn set_path(
+    value: &mut toml::Value,
+    key: &str,
+    new: toml::Value,
+) -> std::result::Result<(), String> {
+    let mut cur = value;
+    let parts: Vec<&str> = key.split('.').collect();
+    for (i, part) in parts.iter().enumerate() {
+        let table = cur
+            .as_table_mut()
+            .ok_or_else(|| format!("override `{key}`: `{part}` is not inside a table"))?;
+        if i + 1 == parts.len() {
+            table.insert((*part).to_owned(), new);
+            return Ok(());
+        }
+        cur = table
+            .entry((*part).to_owned())
+            .or_insert_with(|| toml::Value::Table(Default::default()));
+    }
+    Ok(())
+}

@@ -1,0 +1,420 @@
+//! `dualcot train`: a whole run from a [`TrainConfig`] — dataset, normalisation, VLM checkpoint,
+//! aux LM (loaded or pretrained), teacher, policy, optimizer; then steps with a progress bar,
+//! JSONL metrics, periodic atomic checkpoints, and `--resume` from the newest one.
+
+use crate::aux_pretrain::{pretrain_aux_lm, save_aux_lm, PretrainConfig};
+use crate::batch::{BatchBuilder, TeacherInput};
+use crate::checkpoint::{restore, Checkpointer, TrainerState};
+use crate::config::{TeacherSection, TrainConfig};
+use crate::metrics::MetricsLog;
+use crate::optim::{AdamW, AdamWConfig, GroupConfig};
+use crate::schedule::Schedule;
+use crate::step::{policy_parameters, train_step, StepConfig};
+use crate::{Result, TrainError};
+use data::cot::{CotReader, CotSource};
+use data::dataset::LeRobotDataset;
+use data::loader::{run_epoch, Flow, LoaderConfig};
+use data::normalize::{FeatureStats, NormMode, NormalizationStats, Normalizer};
+use data::sample::{SampleReader, SampleSchema};
+use models::processor::ImageProcessor;
+use models::prompt::Tokenizer;
+use models::qwen3_vl::Qwen3VlConfig;
+use policy::action_head::DitConfig;
+use policy::linguistic_cot::AuxDecoder;
+use policy::sequence::PromptTokens;
+use policy::visual_cot::{DepthPatchTeacher, Teacher};
+use policy::{CotMode, DualCotPolicy, PolicyConfig};
+use std::path::PathBuf;
+use std::time::Instant;
+use tch::{Device, Kind};
+
+pub const NORMALIZATION_FILE: &str = "normalization.json";
+pub const RUN_CONFIG_FILE: &str = "train_config.json";
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct RunSummary {
+    pub steps: u64,
+    pub final_loss: f64,
+    pub checkpoint: PathBuf,
+    pub wall_seconds: f64,
+}
+
+fn input(message: impl Into<String>) -> TrainError {
+    TrainError::Input(message.into())
+}
+
+pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> Result<RunSummary> {
+    let start = Instant::now();
+    let out = &cfg.output.dir;
+    std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
+    let ds = LeRobotDataset::open(&cfg.data.dataset).map_err(|e| input(e.to_string()))?;
+
+    // normalisation from the dataset's stats
+    let stats_path = cfg.data.dataset.join("meta/stats.json");
+    let stats: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(&stats_path).map_err(|e| TrainError::io(&stats_path, e))?,
+    )
+    .map_err(|e| input(format!("{}: {e}", stats_path.display())))?;
+    let mode: NormMode = serde_json::from_value(serde_json::Value::String(
+        cfg.data.normalization.clone(),
+    ))
+    .map_err(|_| {
+        input(format!(
+            "data.normalization `{}` is not min_max, quantile, mean_std or identity",
+            cfg.data.normalization
+        ))
+    })?;
+    let norm = |key: &str, pass: &[usize]| -> Result<Normalizer> {
+        let s = FeatureStats::from_lerobot(&stats, key).map_err(|e| input(e.to_string()))?;
+        Normalizer::new(mode, s, pass).map_err(|e| input(e.to_string()))
+    };
+    let action_norm = norm(&cfg.data.action, &cfg.data.action_passthrough)?;
+    let state_norm = cfg
+        .data
+        .state
+        .as_deref()
+        .map(|k| norm(k, &[]))
+        .transpose()?;
+    let mut norm_file = NormalizationStats::default();
+    norm_file.insert(cfg.data.action.clone(), &action_norm);
+    if let (Some(k), Some(n)) = (&cfg.data.state, &state_norm) {
+        norm_file.insert(k.clone(), n);
+    }
+    norm_file
+        .save(out.join(NORMALIZATION_FILE))
+        .map_err(|e| input(e.to_string()))?;
+
+    // cameras (+ the depth camera the teacher reads)
+    let mut cameras = cfg.data.cameras.clone();
+    let teacher = match &cfg.model.teacher {
+        Some(TeacherSection::Depth { camera, patch }) => {
+            let f = ds
+                .info
+                .feature(&ds.root, camera)
+                .map_err(|e| input(e.to_string()))?;
+            let t = DepthPatchTeacher::new(f.shape[0], f.shape[1], *patch)?;
+            cameras.push(camera.clone());
+            TeacherInput::PackedDepth {
+                camera: cameras.len() - 1,
+                teacher: t,
+            }
+        }
+        None => TeacherInput::None,
+    };
+    let teacher_dims = match &teacher {
+        TeacherInput::PackedDepth { teacher, .. } => teacher.dims(),
+        TeacherInput::None => (1, 1),
+    };
+    let horizon = cfg.model.horizon as usize;
+    let cot_source = match &cfg.data.cot_column {
+        Some(c) => CotSource::Text { column: c.clone() },
+        None => CotSource::None,
+    };
+    let schema = SampleSchema {
+        cameras,
+        state: cfg.data.state.clone(),
+        action: cfg.data.action.clone(),
+        horizon,
+        cot: cot_source.clone(),
+    };
+    let reader = SampleReader::new(&ds, schema).map_err(|e| input(e.to_string()))?;
+
+    // the VLM checkpoint's tokenizer and processor
+    let vlm_dir = &cfg.model.vlm;
+    let vlm_cfg = Qwen3VlConfig::from_file(&vlm_dir.join("config.json"))?;
+    let tokenizer = Tokenizer::from_file(&vlm_dir.join("tokenizer.json"))?;
+    let cot: CotMode = cfg.model.cot.parse()?;
+
+    // the aux LM: loaded, or pretrained here on the dataset's CoT
+    let aux = if !cot.linguistic() {
+        None
+    } else if let Some(preset) = cfg.model.aux_lm.strip_prefix("pretrain:") {
+        let aux_dir = out.join("aux_lm");
+        if aux_dir.join("model.safetensors").is_file() {
+            Some(AuxDecoder::from_pretrained(&aux_dir, device, Kind::Float)?)
+        } else {
+            let reader_cot =
+                CotReader::new(cot_source.clone()).map_err(|e| input(e.to_string()))?;
+            let mut texts: Vec<String> = (0..ds.len())
+                .filter_map(|i| reader_cot.cot(&ds, i).ok().flatten())
+                .collect();
+            texts.sort();
+            texts.dedup();
+            let lm_cfg = models::presets::qwen3_lm(preset)?;
+            let pc = PretrainConfig {
+                steps: cfg.model.aux_pretrain_steps,
+                batch_size: 16,
+                lr: 3e-3,
+                max_tokens: cfg.data.max_cot_tokens,
+                seed: cfg.optim.seed,
+            };
+            let (aux, losses) = pretrain_aux_lm(
+                &lm_cfg,
+                &tokenizer,
+                &texts,
+                tokenizer.token_id("<|im_end|>")?,
+                &pc,
+                device,
+            )?;
+            println!(
+                "aux LM ({preset}) pretrained on {} CoT texts: CE {:.3} -> {:.3} in {} steps",
+                texts.len(),
+                losses.first().copied().unwrap_or(f64::NAN),
+                losses.last().copied().unwrap_or(f64::NAN),
+                losses.len()
+            );
+            save_aux_lm(&aux, &lm_cfg, &vlm_dir.join("tokenizer.json"), &aux_dir)?;
+            Some(aux)
+        }
+    } else {
+        Some(AuxDecoder::from_pretrained(
+            std::path::Path::new(&cfg.model.aux_lm),
+            device,
+            Kind::Float,
+        )?)
+    };
+    let aux_dim = aux.as_ref().map_or(1, |a| a.width());
+
+    let mut pc = PolicyConfig::libero(DitConfig::preset(&cfg.model.dit)?, teacher_dims, aux_dim);
+    pc.cot = cot;
+    pc.visual_queries = cfg.model.visual_queries;
+    pc.linguistic_queries = cfg.model.linguistic_queries;
+    pc.visual_cot_heads = [8, 4, 2, 1]
+        .into_iter()
+        .find(|h| teacher_dims.1 % h == 0)
+        .unwrap_or(1);
+    pc.horizon = cfg.model.horizon;
+    pc.euler_steps = cfg.model.euler_steps;
+    pc.repeated_diffusion_steps = cfg.model.repeated_diffusion_steps;
+    pc.freeze_vision_tower = cfg.model.freeze_vision_tower;
+    pc.action_dim = ds
+        .info
+        .width(&ds.root, &cfg.data.action)
+        .map_err(|e| input(e.to_string()))? as i64;
+    pc.state_dim = match &cfg.data.state {
+        Some(k) => Some(
+            ds.info
+                .width(&ds.root, k)
+                .map_err(|e| input(e.to_string()))? as i64,
+        ),
+        None => None,
+    };
+    tch::manual_seed(cfg.optim.seed as i64);
+    let policy = DualCotPolicy::new(
+        &vlm_cfg,
+        PromptTokens::from_tokenizer(&tokenizer)?,
+        pc,
+        device,
+    )?;
+    policy.load_vlm(vlm_dir)?;
+
+    let builder = BatchBuilder {
+        processor: ImageProcessor::from_file(vlm_dir.join("preprocessor_config.json"))?,
+        tokenizer: Tokenizer::from_file(&vlm_dir.join("tokenizer.json"))?,
+        aux_tokenizer: tokenizer,
+        cot_end: None,
+        max_cot_tokens: cfg.data.max_cot_tokens,
+        vlm_cameras: cfg.data.cameras.len(),
+        transform: Default::default(),
+        state: state_norm,
+        action: action_norm,
+        teacher,
+        horizon,
+        device,
+    };
+    let builder = BatchBuilder {
+        cot_end: builder.aux_tokenizer.token_id("<|im_end|>").ok(),
+        ..builder
+    };
+
+    let o = &cfg.optim;
+    let group = |lr| GroupConfig {
+        lr,
+        weight_decay: o.weight_decay,
+    };
+    let opt_cfg = AdamWConfig {
+        beta1: o.beta1,
+        beta2: o.beta2,
+        eps: 1e-8,
+        groups: vec![group(o.lr_vlm), group(o.lr_cot), group(o.lr_head)],
+    };
+    let mut opt = AdamW::new(policy_parameters(&policy), opt_cfg)?;
+    let schedule = Schedule {
+        warmup_steps: o.warmup_steps,
+        total_steps: o.steps,
+        floor: o.lr_floor,
+    };
+    let step_cfg = StepConfig {
+        seed: o.seed,
+        max_grad_norm: o.max_grad_norm,
+    };
+    let checkpointer = Checkpointer::new(out, cfg.output.keep);
+    let mut step = 0u64;
+    let mut nan_steps = 0u64;
+    if resume {
+        if let Some(dir) = checkpointer.latest()? {
+            let state = restore(&dir, &policy.vs, &mut opt)?;
+            step = state.step;
+            nan_steps = state.extra["nan_steps"].as_u64().unwrap_or(0);
+            opt.step = state.extra["optimizer_step"].as_u64().unwrap_or(step);
+            println!("resumed from {} at step {step}", dir.display());
+        }
+    }
+    let config_json = serde_json::json!({"train": cfg, "policy": policy.config});
+    std::fs::write(
+        out.join(RUN_CONFIG_FILE),
+        serde_json::to_string_pretty(&config_json).unwrap_or_default(),
+    )
+    .map_err(|e| TrainError::io(out, e))?;
+    let norm_bytes =
+        std::fs::read(out.join(NORMALIZATION_FILE)).map_err(|e| TrainError::io(out, e))?;
+    let mut metrics = MetricsLog::open(&out.join("metrics.jsonl"))?;
+
+    let loader = LoaderConfig {
+        batch_size: o.batch_size,
+        seed: o.seed,
+        workers: cfg.data.workers,
+        ..Default::default()
+    };
+    let per_epoch = data::loader::epoch_batches(ds.len(), &loader, 0).len();
+    if per_epoch == 0 {
+        return Err(input(format!(
+            "the dataset has {} frames, fewer than one batch of {}",
+            ds.len(),
+            o.batch_size
+        )));
+    }
+    let bar = progress.then(|| {
+        let b = indicatif::ProgressBar::new(o.steps);
+        b.set_style(
+            indicatif::ProgressStyle::with_template(
+                "{bar:30} {pos}/{len} steps {per_sec} ETA {eta} | {msg}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        b.set_position(step);
+        b
+    });
+    let mut last_loss = f64::NAN;
+    let mut last_ckpt = checkpointer.latest()?.unwrap_or_default();
+    let mut pending: Vec<(Vec<policy::Observation>, policy::Targets)> = Vec::new();
+    let save =
+        |policy: &DualCotPolicy, opt: &AdamW, step: u64, nan_steps: u64| -> Result<PathBuf> {
+            let state = TrainerState {
+                step,
+                extra: serde_json::json!({"nan_steps": nan_steps, "optimizer_step": opt.step}),
+            };
+            checkpointer.save_with(
+                &policy.vs,
+                &config_json,
+                opt,
+                &state,
+                &[(NORMALIZATION_FILE, &norm_bytes)],
+            )
+        };
+    let mut error: Option<TrainError> = None;
+    while step < o.steps && error.is_none() {
+        let micro = step * o.grad_accumulation as u64 + pending.len() as u64;
+        let (epoch, first) = (
+            micro / per_epoch as u64,
+            (micro % per_epoch as u64) as usize,
+        );
+        let started = Instant::now();
+        run_epoch(&reader, &loader, epoch, first, |_, samples| {
+            match builder.build(&samples) {
+                Ok(b) => pending.push(b),
+                Err(e) => {
+                    error = Some(e);
+                    return Ok(Flow::Stop);
+                }
+            }
+            if pending.len() < o.grad_accumulation {
+                return Ok(Flow::Continue);
+            }
+            let micro: Vec<(&[policy::Observation], &policy::Targets)> =
+                pending.iter().map(|(ob, t)| (&ob[..], t)).collect();
+            let report = match train_step(
+                &policy,
+                &mut opt,
+                &schedule,
+                &step_cfg,
+                step,
+                &micro,
+                aux.as_ref(),
+            ) {
+                Ok(r) => r,
+                Err(e) => {
+                    error = Some(e);
+                    return Ok(Flow::Stop);
+                }
+            };
+            pending.clear();
+            step += 1;
+            if report.skipped {
+                nan_steps += 1;
+                eprintln!(
+                    "step {}: non-finite loss or gradient, step skipped ({nan_steps} so far)",
+                    report.step
+                );
+                if nan_steps > o.max_nan_steps {
+                    error = Some(input(format!(
+                        "aborting: {nan_steps} steps had NaN/Inf losses (limit {})",
+                        o.max_nan_steps
+                    )));
+                    return Ok(Flow::Stop);
+                }
+            } else {
+                last_loss = report.loss;
+            }
+            let samples_per_s = (o.batch_size * o.grad_accumulation) as f64
+                / started.elapsed().as_secs_f64().max(1e-9);
+            if step.is_multiple_of(cfg.output.log_every) || step == o.steps {
+                let mut record = serde_json::to_value(&report).unwrap_or_default();
+                record["lr_vlm"] = serde_json::json!(o.lr_vlm * report.lr_factor);
+                record["lr_head"] = serde_json::json!(o.lr_head * report.lr_factor);
+                record["samples_per_s"] = serde_json::json!(samples_per_s);
+                if let Err(e) = metrics.log(&record) {
+                    error = Some(e);
+                    return Ok(Flow::Stop);
+                }
+            }
+            if let Some(b) = &bar {
+                b.set_position(step);
+                b.set_message(format!(
+                    "loss {:.3} act {:.3} vis {} lin {}",
+                    report.loss,
+                    report.action,
+                    report.visual.map_or("-".into(), |v| format!("{v:.4}")),
+                    report.linguistic.map_or("-".into(), |v| format!("{v:.3}"))
+                ));
+            }
+            if step.is_multiple_of(cfg.output.checkpoint_every) || step == o.steps {
+                match save(&policy, &opt, step, nan_steps) {
+                    Ok(dir) => last_ckpt = dir,
+                    Err(e) => {
+                        error = Some(e);
+                        return Ok(Flow::Stop);
+                    }
+                }
+            }
+            Ok(if step >= o.steps {
+                Flow::Stop
+            } else {
+                Flow::Continue
+            })
+        })
+        .map_err(|e| input(e.to_string()))?;
+    }
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    if let Some(e) = error {
+        return Err(e);
+    }
+    Ok(RunSummary {
+        steps: step,
+        final_loss: last_loss,
+        checkpoint: last_ckpt,
+        wall_seconds: start.elapsed().as_secs_f64(),
+    })
+}
