@@ -4,6 +4,7 @@
 mod bench;
 mod data_cmd;
 mod sim_cmd;
+mod sim_policy;
 mod sim_record;
 mod train_cmd;
 mod vlm_forward;

@@ -94,7 +94,13 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             out,
             json,
         } => {
-            let mut p = sim::make_policy(&policy, seed)?;
+            let mut p: Box<dyn sim::Policy> = if std::path::Path::new(&policy).is_dir() {
+                Box::new(crate::sim_policy::CheckpointPolicy::load(
+                    std::path::Path::new(&policy),
+                )?)
+            } else {
+                sim::make_policy(&policy, seed)?
+            };
             let cfg = sim::EvalConfig {
                 suites: sim::Suite::parse_list(&suite)?,
                 episodes_per_task: episodes,

@@ -1,1 +1,20 @@
-//! The openpi-compatible policy server. Arrives with issue 7.
+//! An openpi-compatible websocket policy server.
+//!
+//! Wire format (openpi `openpi-client==0.1.2`): on connect the server sends one binary msgpack
+//! frame with the policy metadata; then the client sends one msgpack observation per binary
+//! frame and gets one msgpack action dict back (`actions`, `server_timing`, `policy_timing`).
+//! numpy arrays use openpi's `msgpack_numpy` encoding ([`msgpack`]). Errors are sent as a text
+//! frame followed by close code 1011. `GET /healthz` answers `200 OK`. starVLA's
+//! `{type, request_id, payload}` envelope is understood on the same port.
+//!
+//! Plug a real policy in by implementing [`PolicyBackend`] and calling [`run`] or [`serve`].
+
+pub mod backend;
+pub mod msgpack;
+pub mod schema;
+pub mod server;
+
+pub use backend::{ActionChunk, EchoBackend, PolicyBackend, SlowBackend};
+pub use msgpack::{DType, NdArray, Value};
+pub use schema::{Image, Observation, ObservationSchema};
+pub use server::{run, serve, Protocol, ServeError, Server, ServerConfig};

@@ -7,6 +7,7 @@ pub mod batch;
 pub mod checkpoint;
 pub mod config;
 pub mod error;
+pub mod inference;
 pub mod metrics;
 pub mod optim;
 pub mod run;

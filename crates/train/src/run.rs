@@ -268,6 +268,20 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     .map_err(|e| TrainError::io(out, e))?;
     let norm_bytes =
         std::fs::read(out.join(NORMALIZATION_FILE)).map_err(|e| TrainError::io(out, e))?;
+    // the checkpoint carries what inference needs besides weights
+    let carried: Vec<(&str, Vec<u8>)> = [
+        (crate::inference::VLM_CONFIG, "config.json"),
+        (crate::inference::TOKENIZER, "tokenizer.json"),
+        (crate::inference::PREPROCESSOR, "preprocessor_config.json"),
+    ]
+    .into_iter()
+    .map(|(name, src)| {
+        let p = vlm_dir.join(src);
+        std::fs::read(&p)
+            .map(|b| (name, b))
+            .map_err(|e| TrainError::io(&p, e))
+    })
+    .collect::<Result<_>>()?;
     let mut metrics = MetricsLog::open(&out.join("metrics.jsonl"))?;
 
     let loader = LoaderConfig {
@@ -304,13 +318,9 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                 step,
                 extra: serde_json::json!({"nan_steps": nan_steps, "optimizer_step": opt.step}),
             };
-            checkpointer.save_with(
-                &policy.vs,
-                &config_json,
-                opt,
-                &state,
-                &[(NORMALIZATION_FILE, &norm_bytes)],
-            )
+            let mut extra: Vec<(&str, &[u8])> = vec![(NORMALIZATION_FILE, &norm_bytes)];
+            extra.extend(carried.iter().map(|(n, b)| (*n, b.as_slice())));
+            checkpointer.save_with(&policy.vs, &config_json, opt, &state, &extra)
         };
     let mut error: Option<TrainError> = None;
     while step < o.steps && error.is_none() {

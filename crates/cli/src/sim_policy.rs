@@ -1,0 +1,71 @@
+//! A trained checkpoint as a policy of the embedded benchmark's evaluator: camera frames and
+//! proprio of the simulator in, the unnormalised action chunk out.
+
+use anyhow::Result;
+use sim::render::RgbImage as SimRgb;
+use sim::{Observation, Policy, SimError};
+use std::path::Path;
+use train::inference::LoadedPolicy;
+
+pub struct CheckpointPolicy {
+    loaded: LoadedPolicy,
+    instruction: String,
+}
+
+impl CheckpointPolicy {
+    pub fn load(dir: &Path) -> Result<Self> {
+        // a run's output directory means its newest checkpoint
+        let ckpt = match train::checkpoint::Checkpointer::new(dir, 1).latest()? {
+            Some(latest) if !dir.join("policy.safetensors").is_file() => latest,
+            _ => dir.to_owned(),
+        };
+        Ok(Self {
+            loaded: LoadedPolicy::load(&ckpt, tch::Device::Cpu)?,
+            instruction: String::new(),
+        })
+    }
+}
+
+fn policy_error(message: &str) -> SimError {
+    SimError::Policy {
+        policy: "checkpoint".into(),
+        message: message.into(),
+    }
+}
+
+fn to_image(img: &Option<SimRgb>) -> Result<image::RgbImage, SimError> {
+    let img = img
+        .as_ref()
+        .ok_or_else(|| policy_error("the checkpoint policy needs camera images"))?;
+    image::RgbImage::from_raw(img.width, img.height, img.data.clone())
+        .ok_or_else(|| policy_error("camera image has the wrong size"))
+}
+
+impl Policy for CheckpointPolicy {
+    fn name(&self) -> &str {
+        "checkpoint"
+    }
+
+    fn reset(&mut self, instruction: &str) -> Result<(), SimError> {
+        self.instruction = instruction.to_owned();
+        Ok(())
+    }
+
+    fn act(&mut self, obs: &Observation) -> Result<Vec<sim::world::Action>, SimError> {
+        let images = [to_image(&obs.agent_rgb)?, to_image(&obs.wrist_rgb)?];
+        let chunk = self
+            .loaded
+            .act(&images, &self.instruction, Some(&obs.state))
+            .map_err(|e| policy_error(&e.to_string()))?;
+        Ok(chunk
+            .into_iter()
+            .map(|step| {
+                let mut a = [0.0f32; 7];
+                for (dst, src) in a.iter_mut().zip(step) {
+                    *dst = src;
+                }
+                a
+            })
+            .collect())
+    }
+}
