@@ -3,6 +3,7 @@
 
 mod bench;
 mod data_cmd;
+mod serve_cmd;
 mod sim_cmd;
 mod sim_policy;
 mod sim_record;
@@ -29,6 +30,8 @@ enum Command {
     Demo(DemoArgs),
     /// Train a DualCoT-VLA policy on a LeRobot dataset.
     Train(train_cmd::TrainArgs),
+    /// Serve a checkpoint over the openpi websocket protocol.
+    Serve(serve_cmd::ServeArgs),
     /// Run a Qwen3-VL checkpoint on one image + prompt and save the tensors.
     VlmForward(vlm_forward::Args),
     /// LeRobot datasets.
@@ -74,6 +77,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Demo(args) => demo(&args),
         Command::VlmForward(args) => vlm_forward::run(&args),
         Command::Train(args) => train_cmd::run(&args),
+        Command::Serve(args) => serve_cmd::run(&args),
         Command::Bench { which } => bench::run(which),
         Command::Data { which } => data_cmd::run(which),
         Command::Sim { cmd } => sim_cmd::run(cmd),
