@@ -3,6 +3,7 @@
 
 mod bench;
 mod data_cmd;
+mod demo;
 mod serve_cmd;
 mod sim_cmd;
 mod sim_policy;
@@ -27,7 +28,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Run the offline end-to-end job on the embedded defaults.
-    Demo(DemoArgs),
+    Demo(demo::DemoArgs),
     /// Train a DualCoT-VLA policy on a LeRobot dataset.
     Train(train_cmd::TrainArgs),
     /// Serve a checkpoint over the openpi websocket protocol.
@@ -51,13 +52,6 @@ enum Command {
     },
 }
 
-#[derive(clap::Args)]
-struct DemoArgs {
-    /// Where the demo writes its outputs.
-    #[arg(long, default_value = "runs/demo")]
-    out: std::path::PathBuf,
-}
-
 fn main() {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -74,7 +68,7 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Demo(args) => demo(&args),
+        Command::Demo(args) => demo::run(&args),
         Command::VlmForward(args) => vlm_forward::run(&args),
         Command::Train(args) => train_cmd::run(&args),
         Command::Serve(args) => serve_cmd::run(&args),
@@ -82,24 +76,4 @@ fn run(cli: Cli) -> Result<()> {
         Command::Data { which } => data_cmd::run(which),
         Command::Sim { cmd } => sim_cmd::run(cmd),
     }
-}
-
-/// Until the training issue lands, the demo runs the backbone end to end on the tiny
-/// transformers-made checkpoint and image shipped in `fixtures/`, and says so.
-fn demo(args: &DemoArgs) -> Result<()> {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let fixtures = root.join("fixtures");
-    println!("dualcot demo: training and closed-loop evaluation arrive with the policy, data and training issues;");
-    println!(
-        "for now this runs the Qwen3-VL backbone on the tiny parity checkpoint and its image."
-    );
-    let forward = vlm_forward::Args {
-        model: fixtures.join("qwen3vl_tiny"),
-        image: fixtures.join("images/forward_64x96.png"),
-        prompt: "pick up the red block and place it in the bowl".into(),
-        out: args.out.join("vlm_forward.safetensors"),
-        device: "cpu".into(),
-        dtype: "f32".into(),
-    };
-    vlm_forward::run(&forward)
 }

@@ -43,6 +43,36 @@ pub const AGENT_DEPTH: &str = "observation.images.depth";
 pub const WRIST_DEPTH: &str = "observation.images.wrist_depth";
 
 pub fn run(args: &RecordArgs) -> Result<()> {
+    record(
+        &args.out,
+        &args.suite,
+        args.episodes_per_task,
+        args.resolution,
+        args.noise,
+        args.seed,
+        args.video,
+    )
+}
+
+/// Records expert episodes of `suite` (a name, a comma list or `all`) into a dataset at `out`.
+pub fn record(
+    out: &std::path::Path,
+    suite: &str,
+    episodes_per_task: usize,
+    resolution: u32,
+    noise: f32,
+    seed: u64,
+    video: bool,
+) -> Result<()> {
+    let args = RecordArgs {
+        suite: suite.to_owned(),
+        episodes_per_task,
+        out: out.to_owned(),
+        resolution,
+        noise,
+        seed,
+        video,
+    };
     let suites = Suite::parse_list(&args.suite)?;
     let res = args.resolution as i64;
     let camera = |dtype: &str, info: Option<serde_json::Value>| Feature {

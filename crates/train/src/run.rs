@@ -323,13 +323,13 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
             checkpointer.save_with(&policy.vs, &config_json, opt, &state, &extra)
         };
     let mut error: Option<TrainError> = None;
+    let mut last_step = Instant::now();
     while step < o.steps && error.is_none() {
         let micro = step * o.grad_accumulation as u64 + pending.len() as u64;
         let (epoch, first) = (
             micro / per_epoch as u64,
             (micro % per_epoch as u64) as usize,
         );
-        let started = Instant::now();
         run_epoch(&reader, &loader, epoch, first, |_, samples| {
             match builder.build(&samples) {
                 Ok(b) => pending.push(b),
@@ -377,7 +377,8 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                 last_loss = report.loss;
             }
             let samples_per_s = (o.batch_size * o.grad_accumulation) as f64
-                / started.elapsed().as_secs_f64().max(1e-9);
+                / last_step.elapsed().as_secs_f64().max(1e-9);
+            last_step = Instant::now();
             if step.is_multiple_of(cfg.output.log_every) || step == o.steps {
                 let mut record = serde_json::to_value(&report).unwrap_or_default();
                 record["lr_vlm"] = serde_json::json!(o.lr_vlm * report.lr_factor);
