@@ -84,17 +84,7 @@ impl PolicyBackend for CheckpointBackend {
 
 pub fn run(args: &ServeArgs) -> Result<()> {
     let device = models::pipeline::parse_device(&args.device)?;
-    let dir = match train::checkpoint::Checkpointer::new(&args.checkpoint, 1).latest()? {
-        Some(latest)
-            if !args
-                .checkpoint
-                .join(train::checkpoint::POLICY_WEIGHTS)
-                .is_file() =>
-        {
-            latest
-        }
-        _ => args.checkpoint.clone(),
-    };
+    let dir = train::checkpoint::resolve(&args.checkpoint)?;
     let loaded = LoadedPolicy::load(&dir, device)?;
     let (horizon, action_dim) = (
         loaded.policy.config.horizon as usize,

@@ -14,11 +14,7 @@ pub struct CheckpointPolicy {
 
 impl CheckpointPolicy {
     pub fn load(dir: &Path) -> Result<Self> {
-        // a run's output directory means its newest checkpoint
-        let ckpt = match train::checkpoint::Checkpointer::new(dir, 1).latest()? {
-            Some(latest) if !dir.join("policy.safetensors").is_file() => latest,
-            _ => dir.to_owned(),
-        };
+        let ckpt = train::checkpoint::resolve(dir)?;
         Ok(Self {
             loaded: LoadedPolicy::load(&ckpt, tch::Device::Cpu)?,
             instruction: String::new(),

@@ -152,3 +152,16 @@ pub fn restore(dir: &Path, vs: &VarStore, optimizer: &mut AdamW) -> Result<Train
         })?;
     Ok(state)
 }
+
+/// A checkpoint directory itself, or a training output directory's newest checkpoint.
+pub fn resolve(dir: &Path) -> Result<PathBuf> {
+    if dir.join(POLICY_WEIGHTS).is_file() {
+        return Ok(dir.to_owned());
+    }
+    Checkpointer::new(dir, 1)
+        .latest()?
+        .ok_or_else(|| TrainError::Checkpoint {
+            path: dir.to_owned(),
+            message: "neither a checkpoint nor a training output directory with checkpoints".into(),
+        })
+}
