@@ -7,10 +7,8 @@ mod common;
 #[path = "openpi_venv.rs"]
 mod openpi_venv;
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use common::{cfg, TestServer};
 use openpi_venv::{run_script, venv_python};
