@@ -1,25 +1,14 @@
 //! `dualcot serve` on a freshly trained tiny checkpoint, driven by the real `openpi-client`
 //! (own venv, numpy<2): metadata, several requests, (H, 7) float32 chunks, timing fields.
 
+mod common;
 #[path = "../../serve/tests/openpi_venv.rs"]
 mod openpi_venv;
 
+use common::{dualcot, tmp};
 use std::net::TcpStream;
-use std::path::PathBuf;
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
-
-fn tmp(name: &str) -> PathBuf {
-    let p = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
-    let _ = std::fs::remove_dir_all(&p);
-    p
-}
-
-fn dualcot() -> Command {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_dualcot"));
-    cmd.current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."));
-    cmd
-}
 
 #[test]
 fn served_checkpoint_answers_the_real_openpi_client() {
@@ -32,20 +21,7 @@ fn served_checkpoint_answers_the_real_openpi_client() {
     };
     let demos = tmp("serve-ckpt-demos");
     let out = tmp("serve-ckpt-run");
-    assert!(dualcot()
-        .args([
-            "sim",
-            "record",
-            "--suite",
-            "goal",
-            "--episodes-per-task",
-            "1",
-            "--out"
-        ])
-        .arg(&demos)
-        .status()
-        .unwrap()
-        .success());
+    common::record_goal_demos(&demos);
     let trained = dualcot()
         .args(["train", "--config", "configs/sim_tiny.toml", "--quiet"])
         .args(["--set", &format!("data.dataset={}", demos.display())])

@@ -1,20 +1,13 @@
 //! `dualcot train` as a process: a run killed with SIGKILL and resumed repeats the losses of an
 //! uninterrupted run after the last checkpoint, and leaves no corrupt checkpoint behind.
 
+mod common;
+
+use common::{repo, tmp};
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn tmp(name: &str) -> PathBuf {
-    let p = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
-    let _ = std::fs::remove_dir_all(&p);
-    p
-}
-
-fn repo() -> PathBuf {
-    PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
-}
 
 fn train_cmd(dataset: &Path, out: &Path, resume: bool) -> Command {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_dualcot"));
@@ -53,20 +46,7 @@ fn losses(out: &Path) -> BTreeMap<u64, f64> {
 #[test]
 fn killed_and_resumed_run_matches_the_uninterrupted_one() {
     let dataset = tmp("train-cli-demos");
-    let status = Command::new(env!("CARGO_BIN_EXE_dualcot"))
-        .args([
-            "sim",
-            "record",
-            "--suite",
-            "goal",
-            "--episodes-per-task",
-            "1",
-            "--out",
-        ])
-        .arg(&dataset)
-        .status()
-        .unwrap();
-    assert!(status.success());
+    common::record_goal_demos(&dataset);
 
     let straight = tmp("train-cli-straight");
     let out = train_cmd(&dataset, &straight, false).output().unwrap();

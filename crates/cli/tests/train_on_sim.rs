@@ -3,6 +3,8 @@
 //! tiny Qwen3 aux LM; samples → normalised batches (depth teacher from the recorded depth
 //! camera) → DualCoT loss → AdamW steps. The loss must fall.
 
+mod common;
+
 use data::dataset::LeRobotDataset;
 use data::loader::{for_each_batch, LoaderConfig};
 use data::normalize::{FeatureStats, NormMode, Normalizer};
@@ -16,7 +18,6 @@ use policy::sequence::PromptTokens;
 use policy::visual_cot::{DepthPatchTeacher, Teacher};
 use policy::{DualCotPolicy, PolicyConfig};
 use std::path::PathBuf;
-use std::process::Command;
 use tch::{Device, Kind};
 use train::batch::{BatchBuilder, TeacherInput};
 use train::optim::{AdamW, AdamWConfig};
@@ -29,22 +30,8 @@ fn fixtures() -> PathBuf {
 
 #[test]
 fn trains_on_a_recorded_dataset_with_a_tiny_hf_checkpoint() {
-    let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("train-on-sim");
-    let _ = std::fs::remove_dir_all(&root);
-    let status = Command::new(env!("CARGO_BIN_EXE_dualcot"))
-        .args([
-            "sim",
-            "record",
-            "--suite",
-            "goal",
-            "--episodes-per-task",
-            "1",
-            "--out",
-        ])
-        .arg(&root)
-        .status()
-        .unwrap();
-    assert!(status.success());
+    let root = common::tmp("train-on-sim");
+    common::record_goal_demos(&root);
     let ds = LeRobotDataset::open(&root).unwrap();
     let horizon = 4;
     let schema = SampleSchema {
