@@ -53,6 +53,12 @@ enum Command {
 }
 
 fn main() {
+    // `dualcot ... | head` should end quietly like other Unix tools, not panic on a closed pipe
+    #[cfg(unix)]
+    // SAFETY: restoring the default action of one signal before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
