@@ -11,7 +11,7 @@ use crate::action_head::{ActionHead, DitContext};
 use crate::config::PolicyConfig;
 use crate::flow_matching::{flow_matching_loss, sample_actions};
 use crate::linguistic_cot::{AuxDecoder, LinguisticCotHead};
-use crate::sequence::{collate, gather_rows, layout, PromptTokens, SequenceBatch};
+use crate::sequence::{collate, gather_rows, layout, PromptTokens, SampleLayout, SequenceBatch};
 use crate::visual_cot::VisualCotHead;
 use crate::{PolicyError, Result};
 use models::qwen3_vl::{GridThw, Qwen3Vl, Qwen3VlConfig, VisionOutput, VlInputs};
@@ -190,17 +190,7 @@ impl DualCotPolicy {
     /// The one VLM forward of a batch of observations.
     pub fn encode(&self, obs: &[Observation]) -> Result<Encoded> {
         let (m, n) = self.config.query_counts();
-        let layouts = obs
-            .iter()
-            .map(|o| {
-                let counts: Vec<i64> = o
-                    .images
-                    .iter()
-                    .map(|i| self.vlm.visual.merged_tokens(i.grid))
-                    .collect();
-                layout(&self.tokens, &counts, &o.instruction_ids, m, n)
-            })
-            .collect();
+        let layouts = obs.iter().map(|o| self.layout_of(o, m, n)).collect();
         let sequence = collate(layouts, self.tokens.placeholder, self.device)?;
         let embeds = self.vlm.embed_tokens(&sequence.input_ids)?;
         let embeds = self.splice_queries(&embeds, &sequence.query_mask, obs.len() as i64)?;
@@ -248,6 +238,26 @@ impl DualCotPolicy {
     }
 
     fn encode_images(&self, obs: &[Observation]) -> Result<(Option<VisionOutput>, Vec<GridThw>)> {
+        let (pixels, grids) = self.pixels(obs)?;
+        let vision = match pixels {
+            Some(p) => Some(self.vlm.visual.forward(&p, &grids)?),
+            None => None,
+        };
+        Ok((vision, grids))
+    }
+
+    /// One observation's sequence with `m` / `n` query slots.
+    fn layout_of(&self, obs: &Observation, m: usize, n: usize) -> SampleLayout {
+        let counts: Vec<i64> = obs
+            .images
+            .iter()
+            .map(|i| self.vlm.visual.merged_tokens(i.grid))
+            .collect();
+        layout(&self.tokens, &counts, &obs.instruction_ids, m, n)
+    }
+
+    /// All images of a batch, concatenated in order on the policy's device, with their grids.
+    fn pixels(&self, obs: &[Observation]) -> Result<(Option<Tensor>, Vec<GridThw>)> {
         let images: Vec<&ImageInput> = obs.iter().flat_map(|o| &o.images).collect();
         if images.is_empty() {
             return Ok((None, vec![]));
@@ -257,8 +267,7 @@ impl DualCotPolicy {
             .iter()
             .map(|i| i.pixel_values.f_to_device(self.device))
             .collect::<std::result::Result<_, _>>()?;
-        let pixels = Tensor::f_cat(&pixels, 0)?;
-        Ok((Some(self.vlm.visual.forward(&pixels, &grids)?), grids))
+        Ok((Some(Tensor::f_cat(&pixels, 0)?), grids))
     }
 
     fn states(&self, obs: &[Observation]) -> Result<Option<Tensor>> {
@@ -382,27 +391,9 @@ impl DualCotPolicy {
         cot_tokens: usize,
     ) -> Result<(Tensor, Vec<i64>)> {
         let _guard = tch::no_grad_guard();
-        let counts: Vec<i64> = obs
-            .images
-            .iter()
-            .map(|i| self.vlm.visual.merged_tokens(i.grid))
-            .collect();
-        let plain = layout(&self.tokens, &counts, &obs.instruction_ids, 0, 0);
+        let plain = self.layout_of(obs, 0, 0);
         let sequence = collate(vec![plain], self.tokens.placeholder, self.device)?;
-        let (vision_pixels, grids) = {
-            let pixels: Vec<Tensor> = obs
-                .images
-                .iter()
-                .map(|i| i.pixel_values.f_to_device(self.device))
-                .collect::<std::result::Result<_, _>>()?;
-            let grids: Vec<GridThw> = obs.images.iter().map(|i| i.grid).collect();
-            let pixels = if pixels.is_empty() {
-                None
-            } else {
-                Some(Tensor::f_cat(&pixels, 0)?)
-            };
-            (pixels, grids)
-        };
+        let (vision_pixels, grids) = self.pixels(std::slice::from_ref(obs))?;
         let inputs = VlInputs {
             input_ids: sequence.input_ids,
             attention_mask: None,

@@ -208,11 +208,22 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     )?;
     policy.load_vlm(vlm_dir)?;
 
+    // CoT targets are tokenised for the aux LM: its own tokenizer.json when it has one
+    let aux_tokenizer_path = match cfg.model.aux_lm.strip_prefix("pretrain:") {
+        None if std::path::Path::new(&cfg.model.aux_lm)
+            .join("tokenizer.json")
+            .is_file() =>
+        {
+            std::path::Path::new(&cfg.model.aux_lm).join("tokenizer.json")
+        }
+        _ => vlm_dir.join("tokenizer.json"),
+    };
+    let aux_tokenizer = Tokenizer::from_file(&aux_tokenizer_path)?;
     let builder = BatchBuilder {
         processor: ImageProcessor::from_file(vlm_dir.join("preprocessor_config.json"))?,
-        tokenizer: Tokenizer::from_file(&vlm_dir.join("tokenizer.json"))?,
-        aux_tokenizer: tokenizer,
-        cot_end: None,
+        cot_end: aux_tokenizer.token_id("<|im_end|>").ok(),
+        tokenizer,
+        aux_tokenizer,
         max_cot_tokens: cfg.data.max_cot_tokens,
         vlm_cameras: cfg.data.cameras.len(),
         transform: Default::default(),
@@ -221,10 +232,6 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         teacher,
         horizon,
         device,
-    };
-    let builder = BatchBuilder {
-        cot_end: builder.aux_tokenizer.token_id("<|im_end|>").ok(),
-        ..builder
     };
 
     let o = &cfg.optim;
