@@ -1,4 +1,5 @@
-//! Named model shapes: `tiny` (the parity goldens and the demo), `small` (benchmarks), and the
+//! Named model shapes: `tiny` (the parity goldens), `demo` (trained from scratch by the demo),
+//! `small` (benchmarks), and the
 //! real checkpoints' shapes. Written as the JSON of a real `config.json` and parsed by the same
 //! code, so a preset cannot drift from what a checkpoint would say.
 
@@ -8,17 +9,36 @@ use crate::qwen3_vl::Qwen3VlConfig;
 use crate::{ModelError, Result};
 use std::path::Path;
 
-pub const VL_PRESETS: &[&str] = &["tiny", "small", "qwen3vl-2b", "qwen3vl-4b"];
+pub const VL_PRESETS: &[&str] = &["tiny", "demo", "small", "qwen3vl-2b", "qwen3vl-4b"];
 pub const LM_PRESETS: &[&str] = &["tiny", "qwen3-0.6b"];
 
 /// A Qwen3-VL config by preset name.
 pub fn qwen3_vl(name: &str) -> Result<Qwen3VlConfig> {
-    let json = match name {
+    let json = qwen3_vl_json(name)?;
+    let path = Path::new(name);
+    let cfg: Qwen3VlConfig = parse_json(&json, path)?;
+    cfg.validate(path)?;
+    Ok(cfg)
+}
+
+/// A Qwen3-VL preset as the text of its `config.json` (what a checkpoint of it carries).
+pub fn qwen3_vl_json(name: &str) -> Result<String> {
+    Ok(match name {
         "tiny" => vl_json(
             r#""vocab_size": 512, "hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 3,
                "num_attention_heads": 4, "num_key_value_heads": 2, "head_dim": 32, "mrope": [6, 5, 5]"#,
             r#""depth": 3, "hidden_size": 32, "intermediate_size": 64, "num_heads": 2,
                "out_hidden_size": 64, "num_position_embeddings": 64, "deepstack_visual_indexes": [0, 2]"#,
+            (505, 506, 503, 504),
+        ),
+        // The tiny checkpoint's vocabulary and special tokens, with room to learn perception
+        // from scratch on CPU (the demo trains it from random init); 8-px patches so a 64×64
+        // camera frame gives 16 merged tokens instead of 4.
+        "demo" => vl_json(
+            r#""vocab_size": 512, "hidden_size": 128, "intermediate_size": 256, "num_hidden_layers": 4,
+               "num_attention_heads": 4, "num_key_value_heads": 2, "head_dim": 32, "mrope": [6, 5, 5]"#,
+            r#""depth": 4, "hidden_size": 128, "intermediate_size": 256, "num_heads": 4, "patch_size": 8,
+               "out_hidden_size": 128, "num_position_embeddings": 64, "deepstack_visual_indexes": [1, 3]"#,
             (505, 506, 503, 504),
         ),
         "small" => vl_json(
@@ -43,11 +63,7 @@ pub fn qwen3_vl(name: &str) -> Result<Qwen3VlConfig> {
             QWEN_TOKENS,
         ),
         other => return Err(unknown(other, VL_PRESETS)),
-    };
-    let path = Path::new(name);
-    let cfg: Qwen3VlConfig = parse_json(&json, path)?;
-    cfg.validate(path)?;
-    Ok(cfg)
+    })
 }
 
 /// A Qwen3 causal-LM config by preset name.
@@ -78,11 +94,16 @@ fn vl_json(text: &str, vision: &str, tokens: (i64, i64, i64, i64)) -> String {
     let (text, mrope) = text
         .split_once(r#", "mrope": "#)
         .unwrap_or((text, "[24, 20, 20]"));
+    let patch = if vision.contains("patch_size") {
+        ""
+    } else {
+        r#""patch_size": 16, "#
+    };
     format!(
         r#"{{"text_config": {{{text}, "rope_theta": 5000000.0, "rms_norm_eps": 1e-6,
               "rope_scaling": {{"rope_type": "default", "mrope_section": {mrope}, "mrope_interleaved": true}},
               "tie_word_embeddings": true, "max_position_embeddings": 262144}},
-           "vision_config": {{{vision}, "patch_size": 16, "temporal_patch_size": 2, "spatial_merge_size": 2,
+           "vision_config": {{{vision}, {patch}"temporal_patch_size": 2, "spatial_merge_size": 2,
               "hidden_act": "gelu_pytorch_tanh"}},
            "image_token_id": {}, "video_token_id": {}, "vision_start_token_id": {}, "vision_end_token_id": {},
            "tie_word_embeddings": true}}"#,

@@ -50,7 +50,7 @@ pub struct DitConfig {
 }
 
 impl DitConfig {
-    pub const PRESETS: [&'static str; 3] = ["dit-b", "dit-l", "tiny"];
+    pub const PRESETS: [&'static str; 4] = ["dit-b", "dit-l", "small", "tiny"];
 
     /// `dit-b` (12 heads × 64), `dit-l` (32 heads × 48), both 16 blocks as starVLA; `tiny` for tests.
     pub fn preset(name: &str) -> Result<Self> {
@@ -67,6 +67,16 @@ impl DitConfig {
         match name {
             "dit-b" => Ok(big(12, 64)),
             "dit-l" => Ok(big(32, 48)),
+            "small" => Ok(DitConfig {
+                layers: 4,
+                heads: 4,
+                head_dim: 32,
+                future_tokens: 8,
+                max_horizon: 32,
+                state_hidden: 128,
+                decoder_hidden: 128,
+                output_dim: 128,
+            }),
             "tiny" => Ok(DitConfig {
                 layers: 2,
                 heads: 2,

@@ -20,6 +20,12 @@ pub struct ModelSection {
     /// Hugging Face Qwen3-VL checkpoint directory (its config.json, safetensors, tokenizer.json,
     /// preprocessor_config.json are used).
     pub vlm: PathBuf,
+    /// Train the VLM from random init at this preset's shape (`models::presets`: tiny, demo,
+    /// small, ...) instead of loading the weights in `vlm`, which still provides tokenizer.json
+    /// and preprocessor_config.json. For runs where no pretrained checkpoint of a fitting size
+    /// exists (the demo); omitted = load `vlm`'s weights.
+    #[serde(default)]
+    pub vlm_preset: Option<String>,
     /// Hugging Face Qwen3 checkpoint directory of the frozen aux LM, or `pretrain:<preset>` to
     /// pretrain that preset on the dataset's CoT first (the demo's path).
     pub aux_lm: String,

@@ -16,7 +16,7 @@ use data::dataset::LeRobotDataset;
 use data::loader::{run_epoch, Flow, LoaderConfig};
 use data::normalize::{FeatureStats, NormMode, NormalizationStats, Normalizer};
 use data::sample::{SampleReader, SampleSchema};
-use models::processor::ImageProcessor;
+use models::processor::{ImageProcessor, ImageProcessorConfig};
 use models::prompt::Tokenizer;
 use models::qwen3_vl::Qwen3VlConfig;
 use policy::action_head::DitConfig;
@@ -121,7 +121,10 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
 
     // the VLM checkpoint's tokenizer and processor
     let vlm_dir = &cfg.model.vlm;
-    let vlm_cfg = Qwen3VlConfig::from_file(&vlm_dir.join("config.json"))?;
+    let vlm_cfg = match &cfg.model.vlm_preset {
+        Some(preset) => models::presets::qwen3_vl(preset)?,
+        None => Qwen3VlConfig::from_file(&vlm_dir.join("config.json"))?,
+    };
     let tokenizer = Tokenizer::from_file(&vlm_dir.join("tokenizer.json"))?;
     let cot: CotMode = cfg.model.cot.parse()?;
 
@@ -206,7 +209,9 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         pc,
         device,
     )?;
-    policy.load_vlm(vlm_dir)?;
+    if cfg.model.vlm_preset.is_none() {
+        policy.load_vlm(vlm_dir)?;
+    }
 
     // CoT targets are tokenised for the aux LM: its own tokenizer.json when it has one
     let aux_tokenizer_path = match cfg.model.aux_lm.strip_prefix("pretrain:") {
@@ -219,8 +224,11 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         _ => vlm_dir.join("tokenizer.json"),
     };
     let aux_tokenizer = Tokenizer::from_file(&aux_tokenizer_path)?;
+    let preprocessor_json = preprocessor_for(&vlm_dir.join("preprocessor_config.json"), &vlm_cfg)?;
     let builder = BatchBuilder {
-        processor: ImageProcessor::from_file(vlm_dir.join("preprocessor_config.json"))?,
+        processor: ImageProcessor::new(ImageProcessorConfig::from_json_str(
+            &String::from_utf8_lossy(&preprocessor_json),
+        )?)?,
         cot_end: aux_tokenizer.token_id("<|im_end|>").ok(),
         tokenizer,
         aux_tokenizer,
@@ -276,7 +284,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     let norm_bytes =
         std::fs::read(out.join(NORMALIZATION_FILE)).map_err(|e| TrainError::io(out, e))?;
     // the checkpoint carries what inference needs besides weights
-    let carried: Vec<(&str, Vec<u8>)> = [
+    let mut carried: Vec<(&str, Vec<u8>)> = [
         (crate::inference::VLM_CONFIG, "config.json"),
         (crate::inference::TOKENIZER, "tokenizer.json"),
         (crate::inference::PREPROCESSOR, "preprocessor_config.json"),
@@ -289,6 +297,10 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
             .map_err(|e| TrainError::io(&p, e))
     })
     .collect::<Result<_>>()?;
+    if let Some(preset) = &cfg.model.vlm_preset {
+        carried[0].1 = models::presets::qwen3_vl_json(preset)?.into_bytes();
+        carried[2].1 = preprocessor_json;
+    }
     let mut metrics = MetricsLog::open(&out.join("metrics.jsonl"))?;
 
     let loader = LoaderConfig {
@@ -435,4 +447,20 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         checkpoint: last_ckpt,
         wall_seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// The checkpoint's `preprocessor_config.json`, with the patch and merge sizes of the VLM that
+/// is trained (they differ when `model.vlm_preset` replaces the checkpoint's architecture).
+fn preprocessor_for(path: &std::path::Path, vlm: &Qwen3VlConfig) -> Result<Vec<u8>> {
+    let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+    let mut json: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| input(format!("{}: {e}", path.display())))?;
+    let obj = json
+        .as_object_mut()
+        .ok_or_else(|| input(format!("{}: not a JSON object", path.display())))?;
+    let v = &vlm.vision_config;
+    obj.insert("patch_size".into(), v.patch_size.into());
+    obj.insert("merge_size".into(), v.spatial_merge_size.into());
+    obj.insert("temporal_patch_size".into(), v.temporal_patch_size.into());
+    Ok(serde_json::to_vec_pretty(&json).unwrap_or_default())
 }
