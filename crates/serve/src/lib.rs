@@ -8,13 +8,18 @@
 //! `{type, request_id, payload}` envelope is understood on the same port.
 //!
 //! Plug a real policy in by implementing [`PolicyBackend`] and calling [`run`] or [`serve`].
+//! [`Client`] is the matching blocking client.
 
 pub mod backend;
+pub mod background;
+pub mod client;
 pub mod msgpack;
 pub mod schema;
 pub mod server;
 
 pub use backend::{ActionChunk, EchoBackend, PolicyBackend, SlowBackend};
+pub use background::BackgroundServer;
+pub use client::{Client, ClientError, ReplyActions};
 pub use msgpack::{DType, NdArray, Value};
 pub use schema::{Image, Observation, ObservationSchema};
 pub use server::{run, serve, Protocol, ServeError, Server, ServerConfig};

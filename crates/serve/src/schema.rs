@@ -90,6 +90,37 @@ impl ObservationSchema {
         })
     }
 
+    /// The inverse of [`Self::parse_openpi`]: the flat map a client sends, images under
+    /// `image_keys` in order (as uint8 HxWx3 ndarrays), the state as a float32 vector.
+    pub fn to_openpi(&self, obs: &Observation) -> Result<Value, String> {
+        if obs.images.len() != self.image_keys.len() {
+            return Err(format!(
+                "observation has {} images, the schema expects {} ({})",
+                obs.images.len(),
+                self.image_keys.len(),
+                self.image_keys.join(", ")
+            ));
+        }
+        let mut entries = Vec::with_capacity(self.image_keys.len() + 2);
+        for (key, img) in self.image_keys.iter().zip(&obs.images) {
+            let a = NdArray::from_u8(vec![img.height, img.width, 3], img.rgb.clone())
+                .map_err(|e| format!("`{key}`: {e}"))?;
+            entries.push((key.clone(), Value::NdArray(a)));
+        }
+        match (&self.state_key, &obs.state) {
+            (Some(key), Some(s)) => {
+                let a = NdArray::from_f32(vec![s.len()], s).map_err(|e| format!("`{key}`: {e}"))?;
+                entries.push((key.clone(), Value::NdArray(a)));
+            }
+            (Some(key), None) if self.require_state => {
+                return Err(format!("the schema requires a state under `{key}`"))
+            }
+            _ => {}
+        }
+        entries.push((self.prompt_key.clone(), Value::Str(obs.prompt.clone())));
+        Ok(Value::map(entries))
+    }
+
     /// Validates one starVLA example `{image: [HWC uint8, …], lang: str, state?: …}`.
     /// `key` is the example's path for error messages.
     pub fn parse_starvla_example(&self, key: &str, ex: &Value) -> Result<Observation, String> {
@@ -252,6 +283,40 @@ mod tests {
         assert_eq!(o.images[1].name, "observation/wrist_image");
         assert_eq!(o.state.unwrap().len(), 8);
         assert_eq!(o.prompt, "do it");
+    }
+
+    #[test]
+    fn to_openpi_round_trips_through_the_wire() {
+        let s = ObservationSchema {
+            image_size: None,
+            ..ObservationSchema::libero()
+        };
+        let image = |name: &str, fill: u8| Image {
+            name: name.into(),
+            height: 4,
+            width: 5,
+            rgb: (0..60).map(|i| fill.wrapping_add(i as u8)).collect(),
+        };
+        let obs = Observation {
+            images: vec![
+                image("observation/image", 0),
+                image("observation/wrist_image", 100),
+            ],
+            state: Some(vec![0.5, -1.25, 3.0, 1e-7, f32::MAX, -0.0, 2.0, 7.0]),
+            prompt: "stack the red block".into(),
+        };
+        let wire = crate::msgpack::encode(&s.to_openpi(&obs).unwrap());
+        let back = s
+            .parse_openpi(&crate::msgpack::decode(&wire).unwrap())
+            .unwrap();
+        assert_eq!(back, obs);
+        let e = s
+            .to_openpi(&Observation {
+                images: vec![image("x", 0)],
+                ..obs
+            })
+            .unwrap_err();
+        assert!(e.contains("1 images") && e.contains("expects 2"), "{e}");
     }
 
     #[test]

@@ -58,10 +58,22 @@ pub fn venv_python() -> Result<PathBuf, String> {
     Ok(python)
 }
 
-/// Runs the script with a time limit; returns (success, combined output).
+/// Runs `python/clients/openpi_smoke.py` with a time limit; returns (success, combined output).
 pub fn run_script(python: &Path, args: &[String], limit: Duration) -> (bool, String) {
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python/clients/openpi_smoke.py");
+    run_repo_script(python, "python/clients/openpi_smoke.py", args, limit)
+}
+
+/// Runs a script given by its path from the repository root, with a time limit.
+pub fn run_repo_script(
+    python: &Path,
+    script: &str,
+    args: &[String],
+    limit: Duration,
+) -> (bool, String) {
     // both crates live two levels below the repository root
+    let script = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .join(script);
     let mut child = Command::new(python)
         .arg(&script)
         .args(args)

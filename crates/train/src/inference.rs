@@ -21,6 +21,14 @@ pub const VLM_CONFIG: &str = "vlm_config.json";
 pub const TOKENIZER: &str = "tokenizer.json";
 pub const PREPROCESSOR: &str = "preprocessor_config.json";
 
+/// One observation for [`LoadedPolicy::act_batch`]: raw camera frames (any size), the
+/// instruction, and the proprio state in the dataset's units.
+pub struct ActInput<'a> {
+    pub images: &'a [image::RgbImage],
+    pub instruction: &'a str,
+    pub state: Option<&'a [f32]>,
+}
+
 pub struct LoadedPolicy {
     pub policy: DualCotPolicy,
     processor: ImageProcessor,
@@ -92,7 +100,47 @@ impl LoadedPolicy {
         instruction: &str,
         state: Option<&[f32]>,
     ) -> Result<Vec<Vec<f32>>> {
-        let images = images
+        let mut chunks = self.act_batch(&[ActInput {
+            images,
+            instruction,
+            state,
+        }])?;
+        chunks
+            .pop()
+            .ok_or_else(|| TrainError::Input("the policy returned no chunk".into()))
+    }
+
+    /// One chunk per input from a single batched forward pass (what the policy server runs
+    /// for concurrent clients). Noise is drawn for the whole batch at once, so a chunk depends
+    /// on its batch-mates' count, as sampling from any batched flow-matching policy does.
+    pub fn act_batch(&self, batch: &[ActInput<'_>]) -> Result<Vec<Vec<Vec<f32>>>> {
+        if batch.is_empty() {
+            return Ok(Vec::new());
+        }
+        let obs = batch
+            .iter()
+            .map(|input| self.observation(input))
+            .collect::<Result<Vec<_>>>()?;
+        let chunk = self.policy.predict(&obs)?; // [B, H, A]
+        let (h, a) = (chunk.size()[1] as usize, chunk.size()[2] as usize);
+        let flat: Vec<f32> = Vec::<f32>::try_from(chunk.f_flatten(0, -1)?)?;
+        flat.chunks(h * a)
+            .map(|sample| {
+                sample
+                    .chunks(a)
+                    .map(|step| {
+                        self.action
+                            .unnormalize(step)
+                            .map_err(|e| TrainError::Input(e.to_string()))
+                    })
+                    .collect()
+            })
+            .collect()
+    }
+
+    fn observation(&self, input: &ActInput<'_>) -> Result<Observation> {
+        let images = input
+            .images
             .iter()
             .map(|img| {
                 let p = self.processor.preprocess(img)?;
@@ -102,27 +150,17 @@ impl LoadedPolicy {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
-        let state = match (&self.state, state) {
+        let state = match (&self.state, input.state) {
             (Some(n), Some(s)) => Some(Tensor::f_from_slice(
                 &n.normalize(s)
                     .map_err(|e| TrainError::Input(e.to_string()))?,
             )?),
             _ => None,
         };
-        let obs = Observation {
+        Ok(Observation {
             images,
-            instruction_ids: self.tokenizer.encode(instruction)?,
+            instruction_ids: self.tokenizer.encode(input.instruction)?,
             state,
-        };
-        let chunk = self.policy.predict(std::slice::from_ref(&obs))?; // [1, H, A]
-        let a = chunk.size()[2] as usize;
-        let flat: Vec<f32> = Vec::<f32>::try_from(chunk.f_flatten(0, -1)?)?;
-        flat.chunks(a)
-            .map(|step| {
-                self.action
-                    .unnormalize(step)
-                    .map_err(|e| TrainError::Input(e.to_string()))
-            })
-            .collect()
+        })
     }
 }
