@@ -2,12 +2,15 @@
 //! library crates.
 
 mod bench;
+mod bench_serve;
 mod data_cmd;
 mod demo;
 mod serve_cmd;
 mod sim_cmd;
 mod sim_policy;
 mod sim_record;
+mod sim_remote;
+mod sim_trace;
 mod train_cmd;
 mod vlm_forward;
 

@@ -5,7 +5,7 @@ use anyhow::Result;
 use serve::{ActionChunk, Observation, PolicyBackend, ServerConfig};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
-use train::inference::LoadedPolicy;
+use train::inference::{ActInput, LoadedPolicy};
 
 #[derive(clap::Args)]
 pub struct ServeArgs {
@@ -24,14 +24,31 @@ pub struct ServeArgs {
     max_batch: usize,
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Seed libtorch's generator (the flow-matching noise) once the policy is loaded: a client
+    /// that is the server's only one then gets the same chunks as `sim eval --policy DIR
+    /// --seed S` computes in-process. Without it the noise differs from run to run.
+    #[arg(long)]
+    seed: Option<u64>,
 }
 
-/// The loaded policy as the server's backend; one inference at a time on the server's worker.
-struct CheckpointBackend {
+/// The loaded policy as the server's backend: the server's worker hands it up to `max_batch`
+/// observations from concurrent clients, run as one batched forward pass.
+pub struct CheckpointBackend {
     policy: Mutex<LoadedPolicy>,
     horizon: usize,
     action_dim: usize,
     max_batch: usize,
+}
+
+impl CheckpointBackend {
+    pub fn new(loaded: LoadedPolicy, max_batch: usize) -> Self {
+        Self {
+            horizon: loaded.policy.config.horizon as usize,
+            action_dim: loaded.policy.config.action_dim as usize,
+            policy: Mutex::new(loaded),
+            max_batch,
+        }
+    }
 }
 
 impl PolicyBackend for CheckpointBackend {
@@ -55,11 +72,10 @@ impl PolicyBackend for CheckpointBackend {
             .policy
             .lock()
             .map_err(|_| "policy lock poisoned".to_owned())?;
-        batch
+        let images = batch
             .iter()
             .map(|obs| {
-                let images = obs
-                    .images
+                obs.images
                     .iter()
                     .map(|img| {
                         image::RgbImage::from_raw(
@@ -71,10 +87,22 @@ impl PolicyBackend for CheckpointBackend {
                             format!("image `{}` has the wrong number of bytes", img.name)
                         })
                     })
-                    .collect::<Result<Vec<_>, String>>()?;
-                let chunk = policy
-                    .act(&images, &obs.prompt, obs.state.as_deref())
-                    .map_err(|e| e.to_string())?;
+                    .collect::<Result<Vec<_>, String>>()
+            })
+            .collect::<Result<Vec<_>, String>>()?;
+        let inputs: Vec<ActInput> = batch
+            .iter()
+            .zip(&images)
+            .map(|(obs, images)| ActInput {
+                images,
+                instruction: &obs.prompt,
+                state: obs.state.as_deref(),
+            })
+            .collect();
+        let chunks = policy.act_batch(&inputs).map_err(|e| e.to_string())?;
+        chunks
+            .into_iter()
+            .map(|chunk| {
                 let flat: Vec<f32> = chunk.into_iter().flatten().collect();
                 ActionChunk::new(flat, self.horizon, self.action_dim)
             })
@@ -90,29 +118,32 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         loaded.policy.config.horizon as usize,
         loaded.policy.config.action_dim as usize,
     );
-    let state_dim = loaded.policy.config.state_dim.map(|d| d as usize);
-    let mut cfg = ServerConfig {
+    let cfg = ServerConfig {
         host: args.host.clone(),
         port: args.port,
         api_key: args.api_key.clone(),
         max_batch: args.max_batch,
-        ..ServerConfig::default()
+        ..server_config(&loaded)
     };
-    // raw frames of any size: the VLM's processor resizes them
-    cfg.schema.image_size = None;
-    cfg.schema.state_dim = state_dim;
     println!(
         "serving {} on ws://{}:{} (horizon {horizon}, action dim {action_dim})",
         dir.display(),
         args.host,
         args.port
     );
-    let backend = CheckpointBackend {
-        policy: Mutex::new(loaded),
-        horizon,
-        action_dim,
-        max_batch: args.max_batch,
-    };
+    if let Some(seed) = args.seed {
+        tch::manual_seed(seed as i64);
+    }
+    let backend = CheckpointBackend::new(loaded, args.max_batch);
     serve::run(cfg, Arc::new(backend))?;
     Ok(())
+}
+
+/// The server settings a checkpoint implies: LIBERO keys, raw frames of any size (the VLM's
+/// processor resizes them), the checkpoint's state size.
+pub fn server_config(loaded: &LoadedPolicy) -> ServerConfig {
+    let mut cfg = ServerConfig::default();
+    cfg.schema.image_size = None;
+    cfg.schema.state_dim = loaded.policy.config.state_dim.map(|d| d as usize);
+    cfg
 }

@@ -25,15 +25,27 @@ pub enum SimCommand {
     },
     /// Closed-loop evaluation of a built-in policy over the suites.
     Eval {
-        /// expert, random or noop.
-        #[arg(long, default_value = "expert")]
-        policy: String,
+        /// expert, random, noop, or a checkpoint / training output directory (default expert).
+        #[arg(long, conflicts_with = "server")]
+        policy: Option<String>,
+        /// Drive a served policy instead (`dualcot serve`, or any openpi-protocol server),
+        /// e.g. ws://127.0.0.1:8000. A fresh `dualcot serve --seed S` serving only this client
+        /// reproduces `--policy DIR --seed S` exactly.
+        #[arg(long)]
+        server: Option<String>,
+        /// Sent to the server as `Authorization: Api-Key <key>`.
+        #[arg(long, requires = "server")]
+        api_key: Option<String>,
+        /// Seconds to wait for the server's reply to one query.
+        #[arg(long, default_value_t = 120.0, requires = "server")]
+        server_timeout: f64,
         /// A suite, a comma-separated list, or "all".
         #[arg(long, default_value = "all")]
         suite: String,
         /// Episodes per task (1..=50).
         #[arg(long, default_value_t = 10)]
         episodes: usize,
+        /// Initial-state offset; also seeds a checkpoint policy's sampling noise.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Actions executed from each chunk before the policy is queried again.
@@ -42,6 +54,12 @@ pub enum SimCommand {
         /// Image side in pixels for policies that look at images.
         #[arg(long, default_value_t = 64)]
         res: u32,
+        /// Step budget of every episode (default: each suite's own).
+        #[arg(long)]
+        max_steps: Option<usize>,
+        /// Write one JSON line per episode start and per query (step, state, chunk) here.
+        #[arg(long)]
+        trace: Option<PathBuf>,
         /// Write report.md, report.json, summary.json, success.png and rollouts.png here.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -86,27 +104,54 @@ pub fn run(cmd: SimCommand) -> Result<()> {
         }
         SimCommand::Eval {
             policy,
+            server,
+            api_key,
+            server_timeout,
             suite,
             episodes,
             seed,
             replan,
             res,
+            max_steps,
+            trace,
             out,
             json,
         } => {
-            let mut p: Box<dyn sim::Policy> = if std::path::Path::new(&policy).is_dir() {
-                Box::new(crate::sim_policy::CheckpointPolicy::load(
-                    std::path::Path::new(&policy),
-                )?)
-            } else {
-                sim::make_policy(&policy, seed)?
+            let mut p: Box<dyn sim::Policy> = match (server, policy) {
+                (Some(url), _) => {
+                    let timeout = std::time::Duration::try_from_secs_f64(server_timeout)
+                        .ok()
+                        .filter(|t| !t.is_zero())
+                        .with_context(|| {
+                            format!("--server-timeout must be a positive number of seconds, got {server_timeout}")
+                        })?;
+                    Box::new(crate::sim_remote::ServerPolicy::connect(
+                        &url,
+                        api_key.as_deref(),
+                        timeout,
+                    )?)
+                }
+                (None, Some(dir)) if std::path::Path::new(&dir).is_dir() => {
+                    let p = crate::sim_policy::CheckpointPolicy::load(std::path::Path::new(&dir))?;
+                    // after loading, as `serve --seed` does: the same noise in both
+                    tch::manual_seed(seed as i64);
+                    Box::new(p)
+                }
+                (None, name) => sim::make_policy(name.as_deref().unwrap_or("expert"), seed)?,
             };
+            if let Some(path) = &trace {
+                p = Box::new(crate::sim_trace::TracingPolicy::new(p, path)?);
+            }
+            if max_steps == Some(0) {
+                anyhow::bail!("--max-steps must be at least 1");
+            }
             let cfg = sim::EvalConfig {
                 suites: sim::Suite::parse_list(&suite)?,
                 episodes_per_task: episodes,
                 seed,
                 replan,
                 renderer: sim::Renderer::new(res, res)?,
+                max_steps,
                 ..sim::EvalConfig::default()
             };
             let report = sim::evaluate(p.as_mut(), &cfg)?;

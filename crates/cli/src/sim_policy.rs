@@ -53,15 +53,19 @@ impl Policy for CheckpointPolicy {
             .loaded
             .act(&images, &self.instruction, Some(&obs.state))
             .map_err(|e| policy_error(&e.to_string()))?;
-        Ok(chunk
-            .into_iter()
-            .map(|step| {
-                let mut a = [0.0f32; 7];
-                for (dst, src) in a.iter_mut().zip(step) {
-                    *dst = src;
-                }
-                a
-            })
-            .collect())
+        Ok(to_sim_actions(chunk.iter().map(Vec::as_slice)))
     }
+}
+
+/// A chunk's rows as the simulator's 7-D actions: the first 7 values of each row (missing
+/// ones 0). In-process and served policies both go through here, so they act identically.
+pub fn to_sim_actions<'a>(rows: impl Iterator<Item = &'a [f32]>) -> Vec<sim::world::Action> {
+    rows.map(|step| {
+        let mut a = [0.0f32; 7];
+        for (dst, src) in a.iter_mut().zip(step) {
+            *dst = *src;
+        }
+        a
+    })
+    .collect()
 }

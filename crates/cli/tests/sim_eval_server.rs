@@ -1,0 +1,177 @@
+//! `dualcot sim eval --server ws://...` against `dualcot serve` reproduces the in-process
+//! `sim eval --policy DIR` on the same checkpoint and seed exactly: the same success rates and
+//! episode lengths, and a bit-identical trace of every query (step, proprio, returned chunk).
+//! A server seeded differently gives a different trace, so the comparison can fail.
+
+mod common;
+
+use common::{dualcot, tmp};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
+
+const EVAL: &[&str] = &[
+    "sim",
+    "eval",
+    "--suite",
+    "goal",
+    "--episodes",
+    "2",
+    "--max-steps",
+    "24",
+    "--json",
+];
+
+fn train_checkpoint() -> PathBuf {
+    let demos = tmp("eval-server-demos");
+    let out = tmp("eval-server-run");
+    common::record_goal_demos(&demos);
+    let trained = dualcot()
+        .args(["train", "--config", "configs/sim_tiny.toml", "--quiet"])
+        .args(["--set", &format!("data.dataset={}", demos.display())])
+        .args(["--set", &format!("output.dir={}", out.display())])
+        .args(["--set", "optim.steps=2", "--set", "optim.batch_size=2"])
+        .args(["--set", "model.aux_pretrain_steps=2"])
+        .output()
+        .unwrap();
+    assert!(
+        trained.status.success(),
+        "{}",
+        String::from_utf8_lossy(&trained.stderr)
+    );
+    out
+}
+
+struct Served(Child, u16);
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn serve(checkpoint: &Path, seed: u64) -> Served {
+    let port = free_port();
+    let child = dualcot()
+        .args(["serve", "--checkpoint"])
+        .arg(checkpoint)
+        .args(["--port", &port.to_string(), "--seed", &seed.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let served = Served(child, port);
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(Instant::now() < deadline, "server did not start");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    served
+}
+
+/// Runs one evaluation; returns (last stdout line = summary JSON, trace text, report.json).
+fn eval(policy_args: &[String], name: &str) -> (String, String, serde_json::Value) {
+    let trace = tmp(&format!("eval-server-{name}.jsonl"));
+    let out = tmp(&format!("eval-server-{name}"));
+    let run = dualcot()
+        .args(EVAL)
+        .args(policy_args)
+        .args(["--seed", "5", "--trace"])
+        .arg(&trace)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&run.stdout).to_string();
+    assert!(
+        run.status.success(),
+        "{name}: {stdout}{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let summary = stdout.lines().last().unwrap_or("").to_owned();
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    (summary, std::fs::read_to_string(&trace).unwrap(), report)
+}
+
+#[test]
+fn served_evaluation_matches_in_process_exactly() {
+    let ckpt = train_checkpoint();
+    let (sum_local, trace_local, report_local) = eval(
+        &["--policy".into(), ckpt.display().to_string()],
+        "in-process",
+    );
+
+    let served = serve(&ckpt, 5);
+    let url = format!("ws://127.0.0.1:{}", served.1);
+    let (sum_remote, trace_remote, report_remote) = eval(&["--server".into(), url], "served");
+    drop(served);
+
+    // 7 goal tasks x 2 episodes, each with at least one query
+    let resets = trace_local
+        .lines()
+        .filter(|l| l.starts_with("{\"reset\""))
+        .count();
+    let queries = trace_local
+        .lines()
+        .filter(|l| l.contains("\"actions\""))
+        .count();
+    assert_eq!(resets, 14, "{trace_local}");
+    assert!(queries >= 14, "{queries} queries");
+    assert!(sum_local.starts_with("{\"overall\""), "{sum_local}");
+    assert_eq!(sum_remote, sum_local);
+    assert_eq!(report_remote["episodes"], report_local["episodes"]);
+    if trace_remote != trace_local {
+        let (i, (a, b)) = trace_local
+            .lines()
+            .zip(trace_remote.lines())
+            .enumerate()
+            .find(|(_, (a, b))| a != b)
+            .unwrap_or((0, ("(length differs)", "")));
+        panic!("traces differ first at line {i}:\nin-process {a}\nserved     {b}");
+    }
+
+    // a differently seeded server samples other noise: the comparison above can fail
+    let other = serve(&ckpt, 6);
+    let url = format!("ws://127.0.0.1:{}", other.1);
+    let (_, trace_other, _) = eval(&["--server".into(), url], "served-seed6");
+    assert_ne!(trace_other, trace_local);
+}
+
+#[test]
+fn no_server_is_a_clear_error() {
+    let port = free_port();
+    let run = dualcot()
+        .args(EVAL)
+        .args(["--server", &format!("ws://127.0.0.1:{port}")])
+        .output()
+        .unwrap();
+    assert!(!run.status.success());
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(
+        err.contains("connecting to the policy server ws://127.0.0.1:")
+            && err.contains("cannot connect"),
+        "{err}"
+    );
+    let both = dualcot()
+        .args(EVAL)
+        .args(["--server", "ws://127.0.0.1:1", "--policy", "expert"])
+        .output()
+        .unwrap();
+    assert!(!both.status.success());
+    assert!(
+        String::from_utf8_lossy(&both.stderr).contains("cannot be used with"),
+        "{}",
+        String::from_utf8_lossy(&both.stderr)
+    );
+}
