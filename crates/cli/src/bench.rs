@@ -17,6 +17,8 @@ pub enum Which {
     Policy(PolicyArgs),
     /// Video decode speed and loader throughput on a synthetic two-camera dataset.
     Loader(LoaderArgs),
+    /// Policy server under N concurrent loopback clients, with and without batching.
+    Serve(crate::bench_serve::ServeBenchArgs),
 }
 
 #[derive(clap::Args)]
@@ -91,6 +93,7 @@ pub fn run(which: Which) -> Result<()> {
         Which::Vlm(args) => vlm(&args),
         Which::Policy(args) => policy_latency(&args),
         Which::Loader(args) => loader_throughput(&args),
+        Which::Serve(args) => crate::bench_serve::run(&args),
     }
 }
 
