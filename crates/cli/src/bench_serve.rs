@@ -2,13 +2,12 @@
 //! (blocking openpi-protocol clients, one thread each) send the same LIBERO-shaped observation
 //! to an in-process server running a checkpoint, with server-side batching off (max batch 1) and
 //! on; reported: p50/p99 round-trip latency, throughput and the mean batch the policy ran. The
-//! baseline, measured in the same run on the same model and input, is the in-process call the
-//! server makes, so the difference is the server's overhead (decode, validation, queueing,
-//! transport).
+//! server's overhead is measured against the in-process call the server makes (same model, same
+//! input), alternating one in-process call and one round trip so that drift in the machine's
+//! load hits both alike.
 
 use crate::serve_cmd::{server_config, CheckpointBackend};
 use anyhow::{bail, Context, Result};
-use models::bench::time_runs;
 use serve::{
     ActionChunk, BackgroundServer, Client, Image, Observation, ObservationSchema, PolicyBackend,
     Value,
@@ -29,7 +28,10 @@ pub struct ServeBenchArgs {
     /// Timed requests per client (after its warm-up).
     #[arg(long, default_value_t = 30)]
     requests: usize,
-    /// Untimed requests per client first (and in-process calls before the baseline).
+    /// Runs of every configuration (interleaved).
+    #[arg(long, default_value_t = 3)]
+    repeats: usize,
+    /// Untimed requests per client first (and untimed pairs before the overhead pairs).
     #[arg(long, default_value_t = 3)]
     warmup: usize,
     /// Largest batch of the batching configuration.
@@ -105,10 +107,13 @@ struct Row {
     batching: bool,
     clients: usize,
     requests: usize,
+    repeats: usize,
     p50_ms: f64,
     p99_ms: f64,
     mean_ms: f64,
+    /// Median over the repeats.
     throughput_rps: f64,
+    throughput_range: [f64; 2],
     /// Median of the server-reported `policy_timing.infer_ms` (the batched forward).
     policy_infer_p50_ms: f64,
     mean_batch: f64,
@@ -123,12 +128,22 @@ fn run_client(
     warmup: usize,
     requests: usize,
     start: &Barrier,
+    on_start: impl Fn(),
 ) -> Result<ClientRun> {
-    let mut c = Client::connect(url, None, Duration::from_secs(300))?;
-    for _ in 0..warmup {
-        c.infer(request)?;
+    let warmed = (|| -> Result<Client> {
+        let mut c = Client::connect(url, None, Duration::from_secs(300))?;
+        for _ in 0..warmup {
+            c.infer(request)?;
+        }
+        Ok(c)
+    })();
+    // every client reaches the barriers, even one that failed, so none waits forever; between
+    // them one client resets the batch log, so it holds the timed phase only
+    if start.wait().is_leader() {
+        on_start();
     }
     start.wait();
+    let mut c = warmed?;
     let t0 = Instant::now();
     let mut samples = Vec::with_capacity(requests);
     for _ in 0..requests {
@@ -155,7 +170,7 @@ fn load_test(
     request: &Value,
     args: &ServeBenchArgs,
     batching: bool,
-) -> Result<Row> {
+) -> Result<Repeat> {
     let cfg = serve::ServerConfig {
         host: "127.0.0.1".into(),
         port: 0,
@@ -169,7 +184,12 @@ fn load_test(
     let barrier = Barrier::new(clients);
     let runs: Vec<Result<ClientRun>> = std::thread::scope(|s| {
         let handles: Vec<_> = (0..clients)
-            .map(|_| s.spawn(|| run_client(&url, request, args.warmup, args.requests, &barrier)))
+            .map(|_| {
+                s.spawn(|| {
+                    let reset = || backend.batches.lock().map(|mut b| b.clear()).unwrap_or(());
+                    run_client(&url, request, args.warmup, args.requests, &barrier, reset)
+                })
+            })
             .collect();
         handles
             .into_iter()
@@ -183,23 +203,132 @@ fn load_test(
     let runs = runs.into_iter().collect::<Result<Vec<_>>>()?;
     let start = runs.iter().map(|r| r.1).min().context("no clients")?;
     let end = runs.iter().map(|r| r.2).max().context("no clients")?;
-    let mut lat: Vec<f64> = runs.iter().flat_map(|r| r.0.iter().map(|s| s.0)).collect();
-    let mut pol: Vec<f64> = runs.iter().flat_map(|r| r.0.iter().map(|s| s.1)).collect();
-    lat.sort_by(f64::total_cmp);
-    pol.sort_by(f64::total_cmp);
-    // batch sizes of the timed phase are mixed with warm-up ones; all are the same load
+    let latencies: Vec<f64> = runs.iter().flat_map(|r| r.0.iter().map(|s| s.0)).collect();
+    let policy: Vec<f64> = runs.iter().flat_map(|r| r.0.iter().map(|s| s.1)).collect();
     let batches = std::mem::take(&mut *backend.batches.lock().unwrap_or_else(|e| e.into_inner()));
-    Ok(Row {
+    Ok(Repeat {
+        throughput: latencies.len() as f64 / (end - start).as_secs_f64(),
+        latencies,
+        policy,
+        batches,
+    })
+}
+
+/// One run of one configuration.
+struct Repeat {
+    latencies: Vec<f64>,
+    policy: Vec<f64>,
+    throughput: f64,
+    batches: Vec<usize>,
+}
+
+/// Latencies pooled over the repeats; throughput: the median repeat's (and the range).
+fn row(batching: bool, clients: usize, repeats: &[Repeat]) -> Row {
+    let mut lat: Vec<f64> = repeats.iter().flat_map(|r| r.latencies.clone()).collect();
+    let mut pol: Vec<f64> = repeats.iter().flat_map(|r| r.policy.clone()).collect();
+    let mut tp: Vec<f64> = repeats.iter().map(|r| r.throughput).collect();
+    let batches: Vec<usize> = repeats.iter().flat_map(|r| r.batches.clone()).collect();
+    for v in [&mut lat, &mut pol, &mut tp] {
+        v.sort_by(f64::total_cmp);
+    }
+    Row {
         batching,
         clients,
         requests: lat.len(),
+        repeats: repeats.len(),
         p50_ms: percentile(&lat, 0.5),
         p99_ms: percentile(&lat, 0.99),
         mean_ms: lat.iter().sum::<f64>() / lat.len().max(1) as f64,
-        throughput_rps: lat.len() as f64 / (end - start).as_secs_f64(),
+        throughput_rps: percentile(&tp, 0.5),
+        throughput_range: [tp[0], tp[tp.len() - 1]],
         policy_infer_p50_ms: percentile(&pol, 0.5),
         mean_batch: batches.iter().sum::<usize>() as f64 / batches.len().max(1) as f64,
-    })
+    }
+}
+
+#[derive(serde::Serialize)]
+struct Overhead {
+    pairs: usize,
+    in_process_ms: f64,
+    round_trip_ms: f64,
+    /// Median of (round trip - in-process) over the pairs.
+    overhead_ms: f64,
+    /// Median of (round trip - the server-reported policy time).
+    outside_policy_ms: f64,
+    /// libtorch intra-op threads on the in-process thread (as on the server's worker).
+    threads: i32,
+}
+
+/// One client, no batching: alternately the server's policy call made in-process (wire images
+/// to frames, one forward, unnormalise; on a thread of its own, like the server's worker) and
+/// one round trip through the server, same model and input.
+fn overhead_pairs(
+    base: &serve::ServerConfig,
+    backend: &Arc<CheckpointBackend>,
+    obs: &Observation,
+    request: &Value,
+    args: &ServeBenchArgs,
+) -> Result<Overhead> {
+    let cfg = serve::ServerConfig {
+        host: "127.0.0.1".into(),
+        port: 0,
+        max_batch: 1,
+        request_timeout_s: 600.0,
+        ..base.clone()
+    };
+    let server = BackgroundServer::start(cfg, backend.clone())?;
+    let mut client = Client::connect(&server.url(), None, Duration::from_secs(300))?;
+    let batch = [obs.clone()];
+    let pairs = args.requests.max(20);
+    let result = std::thread::scope(|s| {
+        s.spawn(|| -> Result<Overhead> {
+            let mut local = Vec::with_capacity(pairs);
+            let mut remote = Vec::with_capacity(pairs);
+            let mut diff = Vec::with_capacity(pairs);
+            let mut outside = Vec::with_capacity(pairs);
+            // a pause before each call: libtorch's intra-op threads of the other thread's
+            // pool spin for a while after a call; both halves start with them parked
+            let settle = || std::thread::sleep(Duration::from_millis(5));
+            for i in 0..args.warmup + pairs {
+                settle();
+                let t = Instant::now();
+                backend.infer(&batch).map_err(anyhow::Error::msg)?;
+                let l = t.elapsed().as_secs_f64() * 1e3;
+                settle();
+                let t = Instant::now();
+                let reply = client.infer(request)?;
+                let r = t.elapsed().as_secs_f64() * 1e3;
+                client.actions(&reply)?;
+                let policy = reply
+                    .get("policy_timing")
+                    .and_then(|p| p.get("infer_ms"))
+                    .and_then(Value::as_f64)
+                    .unwrap_or(f64::NAN);
+                if i >= args.warmup {
+                    local.push(l);
+                    remote.push(r);
+                    diff.push(r - l);
+                    outside.push(r - policy);
+                }
+            }
+            for v in [&mut local, &mut remote, &mut diff, &mut outside] {
+                v.sort_by(f64::total_cmp);
+            }
+            Ok(Overhead {
+                pairs,
+                in_process_ms: percentile(&local, 0.5),
+                round_trip_ms: percentile(&remote, 0.5),
+                overhead_ms: percentile(&diff, 0.5),
+                outside_policy_ms: percentile(&outside, 0.5),
+                threads: tch::get_num_threads(),
+            })
+        })
+        .join()
+        .map_err(|_| anyhow::anyhow!("overhead thread panicked"))?
+    });
+    client.close();
+    server.stop().context("stopping the server")?;
+    result
 }
 
 pub fn run(args: &ServeBenchArgs) -> Result<()> {
@@ -214,8 +343,8 @@ pub fn run(args: &ServeBenchArgs) -> Result<()> {
                 .with_context(|| format!("--clients: `{c}` is not a positive number"))
         })
         .collect::<Result<_>>()?;
-    if args.requests == 0 || args.max_batch == 0 || args.image_size < 28 {
-        bail!("--requests and --max-batch must be at least 1, --image-size at least 28");
+    if args.requests == 0 || args.repeats == 0 || args.max_batch == 0 || args.image_size < 28 {
+        bail!("--requests, --repeats and --max-batch must be at least 1, --image-size at least 28");
     }
     tch::set_num_threads(args.threads);
     let dir = train::checkpoint::resolve(&args.checkpoint)?;
@@ -229,79 +358,72 @@ pub fn run(args: &ServeBenchArgs) -> Result<()> {
     }
     .to_openpi(&obs)
     .map_err(anyhow::Error::msg)?;
-
-    // baseline: the call the server's worker makes (wire images to frames, one batched
-    // forward, unnormalise), on a thread of its own like the worker, same model and input
     let backend = Arc::new(CheckpointBackend::new(loaded, args.max_batch));
-    let runs = args.requests.max(20);
-    let (in_process, worker_threads) = std::thread::scope(|s| {
-        s.spawn(|| {
-            let batch = [obs.clone()];
-            let t = time_runs(tch::Device::Cpu, args.warmup, runs, || {
-                backend.infer(&batch).map(|_| ())
-            });
-            (t, tch::get_num_threads())
-        })
-        .join()
-        .map_err(|_| anyhow::anyhow!("baseline thread panicked"))
-    })?;
-    let in_process = in_process.map_err(anyhow::Error::msg)?;
+
+    let overhead = overhead_pairs(&base, &backend, &obs, &request, args)?;
     let counting = Arc::new(Counting {
         inner: backend,
         batches: Mutex::new(Vec::new()),
     });
-    let mut rows = Vec::new();
-    for batching in [false, true] {
-        for &n in &clients {
-            let row = load_test(&base, counting.clone(), n, &request, args, batching)?;
-            rows.push(row);
+    // configurations interleaved, repeated: drift in the machine's load spreads over all
+    let configs: Vec<(bool, usize)> = [false, true]
+        .iter()
+        .flat_map(|&b| clients.iter().map(move |&n| (b, n)))
+        .collect();
+    let mut repeats: Vec<Vec<Repeat>> = configs.iter().map(|_| Vec::new()).collect();
+    for _ in 0..args.repeats {
+        for (i, &(batching, n)) in configs.iter().enumerate() {
+            let r = load_test(&base, counting.clone(), n, &request, args, batching)?;
+            repeats[i].push(r);
         }
     }
+    let rows: Vec<Row> = configs
+        .iter()
+        .zip(&repeats)
+        .map(|(&(b, n), r)| row(b, n, r))
+        .collect();
 
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     println!(
-        "policy server load test: {} on loopback, {cores} CPU cores, no GPU, libtorch {} threads ({worker_threads} on a worker thread), two {}x{} frames per request, {} timed requests per client",
+        "policy server on loopback: {}, {cores} CPU cores, no GPU, libtorch {} threads ({} on a worker thread), two {}x{} frames per request",
         dir.display(),
         args.threads,
+        overhead.threads,
         args.image_size,
         args.image_size,
-        args.requests
     );
     println!(
-        "in-process (the server's policy call, same model and input, no server): median {:.2} ms (p10 {:.2}, p90 {:.2}) over {} runs",
-        in_process.median_ms, in_process.p10_ms, in_process.p90_ms, in_process.runs
+        "server overhead, 1 client, {} alternating pairs: round trip median {:.2} ms, in-process median {:.2} ms, median paired difference {:.2} ms ({:.2} ms outside the policy call the server timed)",
+        overhead.pairs,
+        overhead.round_trip_ms,
+        overhead.in_process_ms,
+        overhead.overhead_ms,
+        overhead.outside_policy_ms
     );
     println!(
-        "| batching | clients | p50 ms | p99 ms | throughput req/s | mean batch | policy p50 ms |"
+        "{} timed requests per client, {} interleaved repeats (latencies pooled, throughput: median repeat):",
+        args.requests, args.repeats
+    );
+    println!(
+        "| batching | clients | p50 ms | p99 ms | throughput req/s (range) | mean batch | policy p50 ms |"
     );
     println!("|---|---|---|---|---|---|---|");
     for r in &rows {
+        let mode = if r.batching {
+            format!("max {}", args.max_batch)
+        } else {
+            "off".into()
+        };
         println!(
-            "| {} | {} | {:.2} | {:.2} | {:.1} | {:.2} | {:.2} |",
-            if r.batching {
-                format!("max {}", args.max_batch)
-            } else {
-                "off".into()
-            },
+            "| {mode} | {} | {:.2} | {:.2} | {:.1} ({:.1}-{:.1}) | {:.2} | {:.2} |",
             r.clients,
             r.p50_ms,
             r.p99_ms,
             r.throughput_rps,
+            r.throughput_range[0],
+            r.throughput_range[1],
             r.mean_batch,
             r.policy_infer_p50_ms
-        );
-    }
-    let single = rows
-        .iter()
-        .find(|r| !r.batching && r.clients == 1)
-        .map(|r| (r.p50_ms, r.policy_infer_p50_ms));
-    let overhead = single.map(|(p50, _)| p50 - in_process.median_ms);
-    if let Some((p50, policy)) = single {
-        println!(
-            "server overhead, 1 client: p50 round trip {p50:.2} ms - in-process {:.2} ms = {:.2} ms ({:.2} ms of it outside the policy call the server timed)",
-            in_process.median_ms,
-            p50 - in_process.median_ms,
-            p50 - policy
         );
     }
     for &n in &clients {
@@ -311,7 +433,7 @@ pub fn run(args: &ServeBenchArgs) -> Result<()> {
                 .map_or(f64::NAN, |r| r.throughput_rps)
         };
         println!(
-            "{n} clients: batching / no batching throughput = {:.2}x",
+            "{n} clients: throughput with / without batching = {:.2}x",
             tp(true) / tp(false)
         );
     }
@@ -320,13 +442,12 @@ pub fn run(args: &ServeBenchArgs) -> Result<()> {
             "checkpoint": dir,
             "cpu_cores": cores,
             "threads": args.threads,
-            "worker_threads": worker_threads,
             "image_size": args.image_size,
             "max_batch": args.max_batch,
             "max_wait_ms": args.max_wait_ms,
-            "in_process": in_process,
+            "repeats": args.repeats,
+            "overhead": overhead,
             "rows": rows,
-            "overhead_ms": overhead,
         });
         println!("{summary}");
     }

@@ -1,7 +1,8 @@
 //! `dualcot sim eval --server ws://...` against `dualcot serve` reproduces the in-process
 //! `sim eval --policy DIR` on the same checkpoint and seed exactly: the same success rates and
 //! episode lengths, and a bit-identical trace of every query (step, proprio, returned chunk).
-//! A server seeded differently gives a different trace, so the comparison can fail.
+//! A server seeded differently gives a different trace, so the comparison can fail. And the
+//! batched forward the server runs for concurrent clients keeps samples independent.
 
 mod common;
 
@@ -9,6 +10,7 @@ use common::{dualcot, tmp};
 use std::net::TcpStream;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Stdio};
+use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 const EVAL: &[&str] = &[
@@ -22,6 +24,12 @@ const EVAL: &[&str] = &[
     "24",
     "--json",
 ];
+
+/// One tiny trained checkpoint shared by the tests of this file.
+fn checkpoint() -> PathBuf {
+    static CKPT: OnceLock<PathBuf> = OnceLock::new();
+    CKPT.get_or_init(train_checkpoint).clone()
+}
 
 fn train_checkpoint() -> PathBuf {
     let demos = tmp("eval-server-demos");
@@ -106,7 +114,7 @@ fn eval(policy_args: &[String], name: &str) -> (String, String, serde_json::Valu
 
 #[test]
 fn served_evaluation_matches_in_process_exactly() {
-    let ckpt = train_checkpoint();
+    let ckpt = checkpoint();
     let (sum_local, trace_local, report_local) = eval(
         &["--policy".into(), ckpt.display().to_string()],
         "in-process",
@@ -174,4 +182,79 @@ fn no_server_is_a_clear_error() {
         "{}",
         String::from_utf8_lossy(&both.stderr)
     );
+}
+
+/// A sample's chunk in a batch does not depend on its batch-mates (padding to a longer prompt,
+/// other images and state), and a batch of one is exactly `act`. Noise is drawn per batch, so
+/// each comparison reseeds; the batch-mate changes the padded length, hence a float tolerance.
+#[test]
+fn batched_inference_keeps_samples_independent() {
+    use train::inference::{ActInput, LoadedPolicy};
+    let dir = train::checkpoint::resolve(&checkpoint()).unwrap();
+    let policy = LoadedPolicy::load(&dir, tch::Device::Cpu).unwrap();
+    let frames = |seed: u8| -> Vec<image::RgbImage> {
+        (0..2u8)
+            .map(|v| {
+                image::RgbImage::from_fn(64, 64, |x, y| {
+                    image::Rgb([(x as u8) ^ seed, (y as u8).wrapping_add(v * 40), seed])
+                })
+            })
+            .collect()
+    };
+    let (fa, fb, fc) = (frames(1), frames(90), frames(200));
+    let (sa, sb, sc) = ([0.1f32; 8], [-0.3f32; 8], [0.7f32; 8]);
+    let a = ActInput {
+        images: &fa,
+        instruction: "put the red block in the bowl",
+        state: Some(&sa),
+    };
+    let b = ActInput {
+        images: &fb,
+        instruction: "stack the blue block on the green block, then put the bowl in the box",
+        state: Some(&sb),
+    };
+    let c = ActInput {
+        images: &fc,
+        instruction: "open",
+        state: Some(&sc),
+    };
+    let run = |batch: &[ActInput]| {
+        tch::manual_seed(11);
+        policy.act_batch(batch).unwrap()
+    };
+    let with_b = run(&[a, b]);
+    let with_c = run(&[
+        ActInput {
+            images: &fa,
+            instruction: "put the red block in the bowl",
+            state: Some(&sa),
+        },
+        c,
+    ]);
+    assert_eq!(with_b.len(), 2);
+    assert_eq!((with_b[0].len(), with_b[0][0].len()), (8, 7));
+    let max_diff = with_b[0]
+        .iter()
+        .flatten()
+        .zip(with_c[0].iter().flatten())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    println!("sample 0, batch-mate b vs c: max |diff| {max_diff:e}");
+    assert!(
+        max_diff < 1e-4,
+        "sample 0 changed with its batch-mate by {max_diff}"
+    );
+    // the batch-mates themselves differ, so the comparison above is not vacuous
+    assert_ne!(with_b[1], with_c[1]);
+
+    tch::manual_seed(11);
+    let single = policy
+        .act(&fa, "put the red block in the bowl", Some(&sa))
+        .unwrap();
+    let one = run(&[ActInput {
+        images: &fa,
+        instruction: "put the red block in the bowl",
+        state: Some(&sa),
+    }]);
+    assert_eq!(one[0], single);
 }
