@@ -1,5 +1,6 @@
 //! Transformer families and their Hugging Face checkpoints, on libtorch through `tch`.
 //!
+//! - [`da3`]: the Depth Anything 3 encoder (the visual CoT's teacher) and its preprocessing.
 //! - [`nn`]: our thin layer over tch (Linear, Embedding, norms, rotary, attention, MLPs) whose
 //!   parameter paths read like the HF checkpoint keys.
 //! - [`checkpoint`]: `config.json` + (sharded) safetensors loading with errors that name the key.
@@ -14,6 +15,7 @@
 
 pub mod bench;
 pub mod checkpoint;
+pub mod da3;
 pub mod error;
 pub mod nn;
 pub mod pipeline;
