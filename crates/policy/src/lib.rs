@@ -5,6 +5,7 @@
 //!
 //! - [`sequence`]: the input sequence `[V_obs, Q_vis, L_instr, Q_lin]` and its batching.
 //! - [`visual_cot`]: the teacher trait and the Q_spatial cross-attention projector (L_vis).
+//! - [`da3_teacher`]: Depth Anything 3 as the teacher (preprocessing + frozen encoder).
 //! - [`linguistic_cot`]: P_lin and the frozen aux LM (L_lin), CoT decoding.
 //! - [`action_head`]: the DiT (GR00T N1.5 / starVLA style).
 //! - [`flow_matching`]: training time/noise, the velocity loss, the Euler sampler.
@@ -13,6 +14,7 @@
 
 pub mod action_head;
 pub mod config;
+pub mod da3_teacher;
 pub mod error;
 pub mod flow_matching;
 pub mod linguistic_cot;
