@@ -8,6 +8,7 @@ use data::sample::Sample;
 use data::transforms::ImageTransform;
 use models::processor::ImageProcessor;
 use models::prompt::Tokenizer;
+use policy::da3_teacher::Da3Teacher;
 use policy::visual_cot::{DepthPatchTeacher, Teacher};
 use policy::{ImageInput, Observation, Targets};
 use tch::{Device, Kind, Tensor};
@@ -20,6 +21,11 @@ pub enum TeacherInput {
     PackedDepth {
         camera: usize,
         teacher: DepthPatchTeacher,
+    },
+    /// Depth Anything 3 features of the sample camera at this index.
+    Da3 {
+        camera: usize,
+        teacher: Da3Teacher,
     },
 }
 
@@ -112,6 +118,12 @@ impl BatchBuilder {
                     TrainError::Input(format!("sample {} has no depth camera {camera}", s.index))
                 })?;
                 features.push(teacher.features(&unpack_depth(img)?)?);
+            }
+            if let TeacherInput::Da3 { camera, teacher } = &self.teacher {
+                let img = s.images.get(*camera).ok_or_else(|| {
+                    TrainError::Input(format!("sample {} has no DA3 camera {camera}", s.index))
+                })?;
+                features.push(teacher.features_rgb(img)?);
             }
         }
         let a = (actions.len() as i64) / (b * self.horizon as i64);

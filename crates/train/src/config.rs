@@ -53,6 +53,37 @@ pub enum TeacherSection {
     /// Simulator depth stored as packed 16-bit millimetres in an image feature, tiled in
     /// `patch × patch` patches.
     Depth { camera: String, patch: i64 },
+    /// Depth Anything 3 on an RGB camera (a VLM camera or another one): the dense features of
+    /// `layer` (a block index or a list, concatenated; default the model's last output layer)
+    /// of the DA3 checkpoint directory `checkpoint`, after the package's preprocessing at
+    /// `process_res` (default 504) with `resize` (default `upper_bound_resize`).
+    Da3 {
+        checkpoint: PathBuf,
+        camera: String,
+        #[serde(default)]
+        layer: Option<Da3Layers>,
+        #[serde(default)]
+        process_res: Option<u32>,
+        #[serde(default)]
+        resize: Option<String>,
+    },
+}
+
+/// `layer = 11` or `layer = [5, 11]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Da3Layers {
+    One(usize),
+    Many(Vec<usize>),
+}
+
+impl Da3Layers {
+    pub fn to_vec(&self) -> Vec<usize> {
+        match self {
+            Self::One(l) => vec![*l],
+            Self::Many(v) => v.clone(),
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -6,6 +6,7 @@ pub mod aux_pretrain;
 pub mod batch;
 pub mod checkpoint;
 pub mod config;
+pub mod da3;
 pub mod error;
 pub mod inference;
 pub mod metrics;

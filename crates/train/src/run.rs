@@ -99,10 +99,28 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                 teacher: t,
             }
         }
+        Some(section @ TeacherSection::Da3 { camera, .. }) => {
+            let index = match cameras.iter().position(|c| c == camera) {
+                Some(i) => i,
+                None => {
+                    cameras.push(camera.clone());
+                    cameras.len() - 1
+                }
+            };
+            let f = ds
+                .info
+                .feature(&ds.root, camera)
+                .map_err(|e| input(e.to_string()))?;
+            TeacherInput::Da3 {
+                camera: index,
+                teacher: crate::da3::teacher(section, &f.shape, device)?,
+            }
+        }
         None => TeacherInput::None,
     };
     let teacher_dims = match &teacher {
         TeacherInput::PackedDepth { teacher, .. } => teacher.dims(),
+        TeacherInput::Da3 { teacher, .. } => teacher.dims(),
         TeacherInput::None => (1, 1),
     };
     let horizon = cfg.model.horizon as usize;
