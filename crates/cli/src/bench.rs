@@ -17,6 +17,8 @@ pub enum Which {
     Policy(PolicyArgs),
     /// Video decode speed and loader throughput on a synthetic two-camera dataset.
     Loader(LoaderArgs),
+    /// The Depth Anything 3 encoder forward, against the depth-anything-3 package.
+    Da3(crate::bench_da3::Args),
 }
 
 #[derive(clap::Args)]
@@ -91,6 +93,7 @@ pub fn run(which: Which) -> Result<()> {
         Which::Vlm(args) => vlm(&args),
         Which::Policy(args) => policy_latency(&args),
         Which::Loader(args) => loader_throughput(&args),
+        Which::Da3(args) => crate::bench_da3::run(&args),
     }
 }
 

@@ -2,12 +2,14 @@
 //! library crates.
 
 mod bench;
+mod bench_da3;
 mod data_cmd;
 mod demo;
 mod serve_cmd;
 mod sim_cmd;
 mod sim_policy;
 mod sim_record;
+mod teacher_features;
 mod train_cmd;
 mod vlm_forward;
 
@@ -45,6 +47,8 @@ enum Command {
         #[command(subcommand)]
         cmd: sim_cmd::SimCommand,
     },
+    /// One image through a visual-CoT teacher (DA3 or depth), features to a file.
+    TeacherFeatures(teacher_features::Args),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -81,5 +85,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench { which } => bench::run(which),
         Command::Data { which } => data_cmd::run(which),
         Command::Sim { cmd } => sim_cmd::run(cmd),
+        Command::TeacherFeatures(args) => teacher_features::run(&args),
     }
 }
