@@ -34,10 +34,10 @@ fn damaged(
 }
 
 fn load_err(dir: &std::path::Path) -> String {
-    Da3Encoder::from_pretrained(dir, Device::Cpu, Kind::Float)
-        .err()
-        .expect("load must fail")
-        .to_string()
+    match Da3Encoder::from_pretrained(dir, Device::Cpu, Kind::Float) {
+        Ok(_) => panic!("loading {} must fail", dir.display()),
+        Err(e) => e.to_string(),
+    }
 }
 
 #[test]

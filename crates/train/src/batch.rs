@@ -25,7 +25,7 @@ pub enum TeacherInput {
     /// Depth Anything 3 features of the sample camera at this index.
     Da3 {
         camera: usize,
-        teacher: Da3Teacher,
+        teacher: Box<Da3Teacher>,
     },
 }
 

@@ -113,7 +113,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                 .map_err(|e| input(e.to_string()))?;
             TeacherInput::Da3 {
                 camera: index,
-                teacher: crate::da3::teacher(section, &f.shape, device)?,
+                teacher: Box::new(crate::da3::teacher(section, &f.shape, device)?),
             }
         }
         None => TeacherInput::None,
