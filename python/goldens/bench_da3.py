@@ -62,6 +62,7 @@ def main() -> None:
                 "p10_ms": float(np.percentile(times, 10)),
                 "p90_ms": float(np.percentile(times, 90)),
                 "runs": len(times),
+                "times_ms": times,
                 "torch": torch.__version__,
                 "package": version("depth-anything-3"),
             }

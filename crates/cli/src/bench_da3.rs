@@ -2,7 +2,7 @@
 //! `DinoVisionTransformer` timed in the same run (`python/goldens/bench_da3.py`).
 
 use anyhow::{bail, Context, Result};
-use models::bench::time_runs;
+use models::bench::{time_runs, Timings};
 use models::da3::{Da3Config, Da3Encoder, RefViewStrategy};
 use models::pipeline::{parse_device, parse_dtype};
 use std::path::{Path, PathBuf};
@@ -23,6 +23,9 @@ pub struct Args {
     runs: usize,
     #[arg(long, default_value_t = 2)]
     warmup: usize,
+    /// Rounds of (dualcot runs, then reference runs); medians pool all rounds.
+    #[arg(long, default_value_t = 3)]
+    rounds: usize,
     /// CPU threads for libtorch (and the reference).
     #[arg(long, default_value_t = 2)]
     threads: i32,
@@ -60,32 +63,63 @@ pub fn run(args: &Args) -> Result<()> {
     let pixels = tch::Tensor::randn([1, args.views, 3, args.height, args.width], (kind, device));
     let layers = cfg.out_layers.clone();
     let _guard = tch::no_grad_guard();
-    let ours = time_runs(device, args.warmup, args.runs, || {
-        model
-            .forward_layers(&pixels, &layers, RefViewStrategy::default())
-            .map(|_| ())
-    })?;
     let shape = format!(
         "{} ({} x {} blocks), {} view(s) of {}x{}, layers {:?}",
         args.preset, cfg.embed_dim, cfg.depth, args.views, args.height, args.width, layers
     );
+    if args.reference.is_some() && (args.device != "cpu" || args.dtype != "f32") {
+        bail!("the reference runs on cpu in f32 only");
+    }
+    // rounds alternate the two sides, so a shared machine's load drifts over both alike
+    let (mut ours_ms, mut theirs_ms) = (Vec::new(), Vec::new());
+    let mut package = None;
+    for round in 0..args.rounds.max(1) {
+        let mut samples = Vec::new();
+        time_runs(device, args.warmup, 0, || {
+            model
+                .forward_layers(&pixels, &layers, RefViewStrategy::default())
+                .map(|_| ())
+        })?;
+        for _ in 0..args.runs {
+            // one timed run per call: time_runs syncs CUDA before it reads the clock
+            let t = time_runs(device, 0, 1, || {
+                model
+                    .forward_layers(&pixels, &layers, RefViewStrategy::default())
+                    .map(|_| ())
+            })?;
+            samples.push(t.median_ms);
+        }
+        let t = Timings::from_samples(samples.clone());
+        let mut line = format!("round {round}: dualcot median {:.2} ms", t.median_ms);
+        ours_ms.extend(samples);
+        if let Some(python) = &args.reference {
+            let r = reference(python, &cfg, args)?;
+            let times: Vec<f64> = serde_json::from_value(r["times_ms"].clone())?;
+            line += &format!(
+                ", package median {:.2} ms",
+                r["median_ms"].as_f64().unwrap_or(f64::NAN)
+            );
+            theirs_ms.extend(times);
+            package = Some(r);
+        }
+        println!("{line}");
+    }
+    let ours = Timings::from_samples(ours_ms);
     println!(
         "dualcot DA3 {shape}, {device:?} {}, {} threads: median {:.2} ms (p10 {:.2}, p90 {:.2}) over {} runs",
         args.dtype, args.threads, ours.median_ms, ours.p10_ms, ours.p90_ms, ours.runs
     );
-    if let Some(python) = &args.reference {
-        if args.device != "cpu" || args.dtype != "f32" {
-            bail!("the reference runs on cpu in f32 only");
-        }
-        let r = reference(python, &cfg, args)?;
-        let median = r["median_ms"].as_f64().unwrap_or(f64::NAN);
+    if let Some(r) = package {
+        let theirs = Timings::from_samples(theirs_ms);
         println!(
-            "depth-anything-3 {} (torch {}): median {median:.2} ms (p10 {:.2}, p90 {:.2}) -> ratio package/dualcot = {:.2}x",
+            "depth-anything-3 {} (torch {}): median {:.2} ms (p10 {:.2}, p90 {:.2}) over {} runs -> ratio package/dualcot = {:.2}x",
             r["package"].as_str().unwrap_or("?"),
             r["torch"].as_str().unwrap_or("?"),
-            r["p10_ms"].as_f64().unwrap_or(f64::NAN),
-            r["p90_ms"].as_f64().unwrap_or(f64::NAN),
-            median / ours.median_ms
+            theirs.median_ms,
+            theirs.p10_ms,
+            theirs.p90_ms,
+            theirs.runs,
+            theirs.median_ms / ours.median_ms
         );
     }
     Ok(())
