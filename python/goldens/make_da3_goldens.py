@@ -26,7 +26,8 @@ Written (all deleted and regenerated; the run is deterministic, fixed seeds, one
 - fixtures/goldens/da3_preprocess.safetensors: per case `{case}.image` (u8 HWC input),
   `{case}.resized` (u8 HWC after the package's cv2 resizes), `{case}.params` ([process_res,
   method index]); `end_to_end` also has `.pixels` (f32 CHW after ImageNet normalisation) and
-  `.layer{N}`, the tiny model's features of those pixels.
+  `.layer{N}`, the tiny model's features of those pixels; `views.image{0,1}` and `views.pixels`
+  (`[2, 3, H, W]`) are two views of different shapes through the processor together.
 """
 
 from __future__ import annotations
@@ -231,6 +232,14 @@ def main() -> None:
             pre[f"{name}.pixels"] = pixels.contiguous()
         pre[f"{name}.params"] = torch.tensor([res, METHODS.index(method)])
         print(f"preprocess {name}: {w}x{h} -> {resized.shape[1]}x{resized.shape[0]} ({method})")
+    # two views of different shapes: both come out of the resize at different sizes and the
+    # package centre-crops them to the smaller height and width
+    views = [smooth_image(rng, 50, 70), smooth_image(rng, 60, 60)]
+    pixels, _, _ = proc(views, process_res=42, process_res_method="upper_bound_resize", num_workers=1)
+    pre["views.image0"] = torch.from_numpy(views[0])
+    pre["views.image1"] = torch.from_numpy(views[1])
+    pre["views.pixels"] = pixels.contiguous()
+    print(f"preprocess views: 70x50 and 60x60 -> {tuple(pixels.shape)}")
     # the tiny model on the end-to-end image
     with torch.no_grad():
         outs, _ = tiny.get_intermediate_layers(pre["end_to_end.pixels"][None, None], TINY["out_layers"])

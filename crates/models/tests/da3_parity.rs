@@ -220,3 +220,38 @@ fn official_config_names_give_the_package_shapes() {
         .to_string();
     assert!(e.contains("model_name") && e.contains("da4-huge"), "{e}");
 }
+
+#[test]
+fn views_of_different_shapes_are_cropped_like_the_package() {
+    let g = goldens("da3_preprocess.safetensors");
+    let views = [to_rgb(&g["views.image0"]), to_rgb(&g["views.image1"])];
+    let pre = Da3Preprocessor {
+        process_res: 42,
+        ..Default::default()
+    };
+    let ours = pre.preprocess_views(&views, Device::Cpu).unwrap();
+    let want = &g["views.pixels"];
+    assert_eq!(ours.size(), want.size());
+    let d = max_abs_diff(&ours, want);
+    assert!(d <= 1e-6, "views max|Δ| {d:e}");
+}
+
+#[test]
+fn bf16_weights_run_and_stay_close_to_f32() {
+    // dtype plumbing (position embedding resize in f32 and back, rotary tables in the model
+    // dtype): bf16 has ~3 significant digits, so only closeness is asked
+    let _guard = tch::no_grad_guard();
+    let g = goldens("da3_encoder.safetensors");
+    let (_vs, m) =
+        Da3Encoder::from_pretrained(&fixtures().join("da3_tiny"), Device::Cpu, Kind::BFloat16)
+            .unwrap();
+    let out = m
+        .forward_layers(&g["nonsquare.pixels"], &[4], RefViewStrategy::default())
+        .unwrap();
+    assert_eq!(out[0].kind(), Kind::BFloat16);
+    let want = &g["nonsquare.layer4"];
+    let scale = want.abs().max().double_value(&[]);
+    let rel = max_abs_diff(&out[0], want) / scale;
+    println!("bf16 vs f32: max|Δ| / max|ref| = {rel:.3e}");
+    assert!(rel < 0.05, "{rel}");
+}
