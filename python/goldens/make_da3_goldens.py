@@ -19,7 +19,7 @@ Written (all deleted and regenerated; the run is deterministic, fixed seeds, one
   `model.backbone.pretrained.` as in the official checkpoints, plus one head tensor the encoder
   must ignore.
 - fixtures/da3_tiny_mono/{config.json, model.safetensors}: the monocular layout (no alternation,
-  no RoPE, cat_token off), keys under the same prefix.
+  no RoPE, cat_token off) with the giant's SwiGLU feed-forward, keys under the same prefix.
 - fixtures/goldens/da3_encoder.safetensors: per case `{case}.pixels` (bf16, exactly representable,
   fed to both sides as f32), `{case}.layer{N}` (f32 `[B, S, P, C]`), `{case}.ref_view` (int64
   `[B]`, the reference view the package chose, when it chose one).
@@ -74,7 +74,8 @@ MONO = dict(
     depth=2,
     num_heads=2,
     mlp_ratio=4.0,
-    ffn="mlp",
+    # the giant's SwiGLU feed-forward, tested here (no fixture has the giant's shape)
+    ffn="swiglu",
     patch_size=14,
     img_size=42,
     out_layers=[0, 1],
@@ -95,7 +96,7 @@ def build(cfg: dict, seed: int) -> DinoVisionTransformer:
         depth=cfg["depth"],
         num_heads=cfg["num_heads"],
         mlp_ratio=cfg["mlp_ratio"],
-        ffn_layer=cfg["ffn"],
+        ffn_layer="swiglufused" if cfg["ffn"] == "swiglu" else cfg["ffn"],
         alt_start=cfg["alt_start"],
         qknorm_start=cfg["qknorm_start"],
         rope_start=cfg["rope_start"],
