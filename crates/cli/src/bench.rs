@@ -19,6 +19,8 @@ pub enum Which {
     Loader(LoaderArgs),
     /// Policy server under N concurrent loopback clients, with and without batching.
     Serve(crate::bench_serve::ServeBenchArgs),
+    /// The Depth Anything 3 encoder forward, against the depth-anything-3 package.
+    Da3(crate::bench_da3::Args),
 }
 
 #[derive(clap::Args)]
@@ -94,6 +96,7 @@ pub fn run(which: Which) -> Result<()> {
         Which::Policy(args) => policy_latency(&args),
         Which::Loader(args) => loader_throughput(&args),
         Which::Serve(args) => crate::bench_serve::run(&args),
+        Which::Da3(args) => crate::bench_da3::run(&args),
     }
 }
 

@@ -3,6 +3,7 @@
 
 mod bench;
 mod bench_serve;
+mod bench_da3;
 mod data_cmd;
 mod demo;
 mod serve_cmd;
@@ -11,6 +12,7 @@ mod sim_policy;
 mod sim_record;
 mod sim_remote;
 mod sim_trace;
+mod teacher_features;
 mod train_cmd;
 mod vlm_forward;
 
@@ -48,6 +50,8 @@ enum Command {
         #[command(subcommand)]
         cmd: sim_cmd::SimCommand,
     },
+    /// One image through a visual-CoT teacher (DA3 or depth), features to a file.
+    TeacherFeatures(teacher_features::Args),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -84,5 +88,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench { which } => bench::run(which),
         Command::Data { which } => data_cmd::run(which),
         Command::Sim { cmd } => sim_cmd::run(cmd),
+        Command::TeacherFeatures(args) => teacher_features::run(&args),
     }
 }
