@@ -20,7 +20,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 20)]
     pub episodes_per_task: usize,
     /// Camera image side in pixels (recording, training and evaluation).
-    #[arg(long, default_value_t = 128)]
+    #[arg(long, default_value_t = 64)]
     pub resolution: u32,
     /// Training steps per variant.
     #[arg(long, default_value_t = 3000)]
@@ -41,6 +41,10 @@ pub struct DemoArgs {
     /// the paper's Table 4 layout.
     #[arg(long)]
     pub ablation: bool,
+    /// Variants trained and evaluated side by side, each in its own `dualcot` child process on
+    /// one thread (use the machine's core count for `--ablation`); 1 runs in this process.
+    #[arg(long, default_value_t = 1)]
+    pub jobs: usize,
     /// Extra training config overrides (`key=value`, as `dualcot train --set`).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub overrides: Vec<String>,
@@ -75,14 +79,54 @@ fn row_label(mode: CotMode) -> &'static str {
     }
 }
 
-/// `{"suites": {"<suite>": rate}, "overall": rate}`.
-fn rates_json(report: &sim::EvalReport) -> serde_json::Value {
-    let suites: serde_json::Map<String, serde_json::Value> = report
-        .suites
-        .iter()
-        .map(|s| (s.suite.name().to_string(), s.success_rate.into()))
-        .collect();
-    serde_json::json!({"suites": suites, "overall": report.overall})
+/// Success rate per suite and overall (the mean over suites), from an in-process evaluation
+/// or from a child's `sim eval --json` line.
+struct Rates {
+    suites: Vec<(String, f64)>,
+    overall: f64,
+}
+
+impl Rates {
+    fn of(report: &sim::EvalReport) -> Self {
+        Rates {
+            suites: report
+                .suites
+                .iter()
+                .map(|s| (s.suite.name().to_string(), f64::from(s.success_rate)))
+                .collect(),
+            overall: f64::from(report.overall),
+        }
+    }
+
+    /// `{"suites": {"<suite>": {"success_rate": r, ...}}, "overall": r}` as `sim eval` prints it.
+    fn from_summary(v: &serde_json::Value) -> Result<Self> {
+        let suites = v["suites"]
+            .as_object()
+            .context("no `suites` in the evaluation summary")?
+            .iter()
+            .map(|(name, s)| {
+                let r = s["success_rate"]
+                    .as_f64()
+                    .with_context(|| format!("no success_rate for suite {name}"))?;
+                Ok((name.clone(), r))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let overall = v["overall"].as_f64().context("no `overall` in the summary")?;
+        let order = |n: &str| sim::Suite::ALL.iter().position(|s| s.name() == n);
+        let mut suites = suites;
+        suites.sort_by_key(|(n, _)| order(n));
+        Ok(Rates { suites, overall })
+    }
+
+    /// `{"suites": {"<suite>": rate}, "overall": rate}`.
+    fn json(&self) -> serde_json::Value {
+        let suites: serde_json::Map<String, serde_json::Value> = self
+            .suites
+            .iter()
+            .map(|(n, r)| (n.clone(), (*r).into()))
+            .collect();
+        serde_json::json!({"suites": suites, "overall": self.overall})
+    }
 }
 
 /// A recorded dataset is reused only when it was recorded at the requested resolution.
@@ -105,7 +149,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     } else {
         vec![CotMode::Both]
     };
-    let stages = 2 + 2 * variants.len();
+    let per_variant = if args.jobs <= 1 { 2 * variants.len() } else { 1 };
+    let stages = 2 + per_variant;
     let mut stage = 0;
     let mut next = |what: String| {
         stage += 1;
@@ -146,45 +191,82 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         max_steps: args.eval_max_steps,
         ..sim::EvalConfig::default()
     };
-    let mut results = Vec::new();
-    let mut both_checkpoint = None;
-    for &mode in &variants {
+    let train_overrides = |mode: CotMode| {
         let name = mode_name(mode);
-        next(format!(
-            "training cot = {name}, {} steps (aux LM pretraining first when the linguistic stream is on)",
-            args.steps
-        ));
-        let train_dir = args.out.join(format!("train-{name}"));
-        let mut overrides = vec![
+        let mut o = vec![
             format!("data.dataset={}", demos.display()),
-            format!("output.dir={}", train_dir.display()),
+            format!("output.dir={}", args.out.join(format!("train-{name}")).display()),
             format!("optim.steps={}", args.steps),
             format!("optim.seed={}", args.seed),
             format!("model.cot={name}"),
             format!("model.vlm={}", root.join("fixtures/qwen3vl_tiny").display()),
         ];
-        overrides.extend(args.overrides.iter().cloned());
-        let cfg =
-            train::config::TrainConfig::load(&root.join("configs/sim_demo.toml"), &overrides)?;
-        let summary = train::run::run(&cfg, false, tch::Device::Cpu, !args.json)?;
-        println!(
-            "      {} steps in {:.1} min, final loss {:.4}",
-            summary.steps,
-            summary.wall_seconds / 60.0,
-            summary.final_loss
-        );
-        next(format!(
-            "evaluating cot = {name} closed-loop, {} episodes per task",
-            args.eval_episodes
-        ));
-        let mut trained = CheckpointPolicy::load(&train_dir)?;
-        let report = sim::evaluate(&mut trained, &eval)?;
-        sim::write_report(&report, &args.out.join(format!("report-{name}")))?;
-        if mode == CotMode::Both {
-            both_checkpoint = Some(summary.checkpoint.clone());
+        o.extend(args.overrides.iter().cloned());
+        o
+    };
+    let config_path = root.join("configs/sim_demo.toml");
+    let mut results: Vec<(CotMode, Rates)> = Vec::new();
+    if args.jobs <= 1 {
+        for &mode in &variants {
+            let name = mode_name(mode);
+            next(format!(
+                "training cot = {name}, {} steps (aux LM pretraining first when the linguistic stream is on)",
+                args.steps
+            ));
+            let cfg = train::config::TrainConfig::load(&config_path, &train_overrides(mode))?;
+            let summary = train::run::run(&cfg, false, tch::Device::Cpu, !args.json)?;
+            println!(
+                "      {} steps in {:.1} min, final loss {:.4}",
+                summary.steps,
+                summary.wall_seconds / 60.0,
+                summary.final_loss
+            );
+            next(format!(
+                "evaluating cot = {name} closed-loop, {} episodes per task",
+                args.eval_episodes
+            ));
+            let mut trained = CheckpointPolicy::load(&cfg.output.dir)?;
+            // seeded after loading, as `sim eval --policy` does, so the numbers reproduce
+            tch::manual_seed(args.seed as i64);
+            let report = sim::evaluate(&mut trained, &eval)?;
+            sim::write_report(&report, &args.out.join(format!("report-{name}")))?;
+            results.push((mode, Rates::of(&report)));
         }
-        results.push((mode, report));
+    } else {
+        next(format!(
+            "training and evaluating {} variants, {} at a time in child processes, {} steps each",
+            variants.len(),
+            args.jobs,
+            args.steps
+        ));
+        let exe = std::env::current_exe().context("locating the dualcot binary")?;
+        let queue = std::sync::Mutex::new(variants.clone());
+        let done = std::sync::Mutex::new(Vec::new());
+        std::thread::scope(|scope| {
+            for _ in 0..args.jobs.min(variants.len()) {
+                scope.spawn(|| loop {
+                    let Some(mode) = queue.lock().map(|mut q| q.pop()).ok().flatten() else {
+                        return;
+                    };
+                    let r = variant_in_children(&exe, &config_path, &train_overrides(mode), mode, args);
+                    if let Ok(mut d) = done.lock() {
+                        d.push((mode, r));
+                    }
+                });
+            }
+        });
+        let mut done = done.into_inner().unwrap_or_default();
+        done.sort_by_key(|(m, _)| variants.iter().position(|v| v == m));
+        for (mode, r) in done {
+            results.push((mode, r?));
+        }
     }
+    let both_checkpoint = results
+        .iter()
+        .any(|(m, _)| *m == CotMode::Both)
+        .then(|| train::checkpoint::resolve(&args.out.join("train-both")))
+        .transpose()?;
+    next("evaluating the scripted expert and a random policy".into());
     let expert = sim::evaluate(sim::make_policy("expert", args.seed)?.as_mut(), &eval)?;
     let random = sim::evaluate(sim::make_policy("random", args.seed)?.as_mut(), &eval)?;
     let wall = start.elapsed().as_secs_f64();
@@ -193,6 +275,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         "\nSuccess rate (%) on the embedded benchmark, {} episodes per task, seed {}:\n",
         args.eval_episodes, args.seed
     );
+    let (expert, random) = (Rates::of(&expert), Rates::of(&random));
     print!("{}", table(&results, &expert, &random));
     println!(
         "\nreports in {}/report-*; wall time {:.1} min",
@@ -202,12 +285,12 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     if args.json {
         let variants: serde_json::Map<String, serde_json::Value> = results
             .iter()
-            .map(|(m, r)| (mode_name(*m).to_string(), rates_json(r)))
+            .map(|(m, r)| (mode_name(*m).to_string(), r.json()))
             .collect();
         let json = serde_json::json!({
             "variants": variants,
-            "expert": rates_json(&expert),
-            "random": rates_json(&random),
+            "expert": expert.json(),
+            "random": random.json(),
             "wall_seconds": wall,
             "checkpoint": both_checkpoint,
         });
@@ -217,22 +300,18 @@ pub fn run(args: &DemoArgs) -> Result<()> {
 }
 
 /// The paper's Table 4 layout: one row per policy, one column per suite, then the average.
-fn table(
-    results: &[(CotMode, sim::EvalReport)],
-    expert: &sim::EvalReport,
-    random: &sim::EvalReport,
-) -> String {
+fn table(results: &[(CotMode, Rates)], expert: &Rates, random: &Rates) -> String {
     let mut s = String::from("| method |");
-    for suite in &expert.suites {
-        s += &format!(" {} |", suite.suite.name());
+    for (name, _) in &expert.suites {
+        s += &format!(" {name} |");
     }
     s += " avg |\n|---|";
     s += &"---:|".repeat(expert.suites.len() + 1);
     s += "\n";
-    let mut row = |label: &str, r: &sim::EvalReport| {
+    let mut row = |label: &str, r: &Rates| {
         s += &format!("| {label} |");
-        for suite in &r.suites {
-            s += &format!(" {:.1} |", 100.0 * suite.success_rate);
+        for (_, rate) in &r.suites {
+            s += &format!(" {:.1} |", 100.0 * rate);
         }
         s += &format!(" {:.1} |\n", 100.0 * r.overall);
     };
@@ -242,4 +321,60 @@ fn table(
         row(row_label(*mode), r);
     }
     s
+}
+
+/// One variant as `dualcot train` then `dualcot sim eval --json` child processes on one thread
+/// each; their output is kept in the variant's directory.
+fn variant_in_children(
+    exe: &Path,
+    config: &Path,
+    overrides: &[String],
+    mode: CotMode,
+    args: &DemoArgs,
+) -> Result<Rates> {
+    let name = mode_name(mode);
+    let run = |what: &str, cmd: &mut std::process::Command| -> Result<String> {
+        let out = cmd
+            .env("OMP_NUM_THREADS", "1")
+            .output()
+            .with_context(|| format!("starting {what} for cot = {name}"))?;
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        let log = args.out.join(format!("{what}-{name}.log"));
+        let _ = std::fs::write(
+            &log,
+            format!("{stdout}\n{}", String::from_utf8_lossy(&out.stderr)),
+        );
+        anyhow::ensure!(
+            out.status.success(),
+            "{what} for cot = {name} failed; its output is in {}",
+            log.display()
+        );
+        Ok(stdout)
+    };
+    let mut train = std::process::Command::new(exe);
+    train.args(["train", "--quiet", "--config"]).arg(config);
+    for o in overrides {
+        train.args(["--set", o]);
+    }
+    let stdout = run("train", &mut train)?;
+    println!("      cot = {name}: {}", stdout.lines().last().unwrap_or("trained"));
+    let mut eval = std::process::Command::new(exe);
+    eval.args(["sim", "eval", "--json", "--policy"])
+        .arg(args.out.join(format!("train-{name}")))
+        .args(["--episodes", &args.eval_episodes.to_string()])
+        .args(["--seed", &args.seed.to_string()])
+        .args(["--replan", &args.replan.to_string()])
+        .args(["--res", &args.resolution.to_string()])
+        .arg("--out")
+        .arg(args.out.join(format!("report-{name}")));
+    if let Some(m) = args.eval_max_steps {
+        eval.args(["--max-steps", &m.to_string()]);
+    }
+    let stdout = run("eval", &mut eval)?;
+    let last = stdout.lines().last().unwrap_or_default();
+    let summary: serde_json::Value = serde_json::from_str(last)
+        .with_context(|| format!("cot = {name}: the evaluation printed no JSON summary"))?;
+    let rates = Rates::from_summary(&summary)?;
+    println!("      cot = {name}: {:.1} % overall", 100.0 * rates.overall);
+    Ok(rates)
 }
