@@ -180,3 +180,57 @@ fn trains_on_a_recorded_dataset_with_a_tiny_hf_checkpoint() {
     })
     .unwrap();
 }
+
+/// `dualcot train`'s loop with the teacher cache on and off: the same losses step for step (the
+/// cached features are the live ones, bit for bit), plots next to the checkpoints, and a second
+/// run on the same cache directory reuses the cache.
+#[test]
+fn teacher_cache_on_and_off_give_the_same_losses() {
+    let root = common::tmp("train-cache-demos");
+    common::record_goal_demos(&root);
+    let cache_dir = common::tmp("train-cache-dir");
+    let run = |name: &str, cached: bool, steps: u64| {
+        let out = common::tmp(name);
+        let sets: Vec<String> = vec![
+            format!("model.vlm={}", fixtures().join("qwen3vl_tiny").display()),
+            "model.cot=visual".into(),
+            "model.repeated_diffusion_steps=1".into(),
+            format!("data.dataset={}", root.display()),
+            format!("data.teacher_cache={cached}"),
+            format!("data.teacher_cache_dir={}", cache_dir.display()),
+            format!("output.dir={}", out.display()),
+            format!("optim.steps={steps}"),
+            "optim.batch_size=2".into(),
+            "output.log_every=1".into(),
+            "output.checkpoint_every=2".into(),
+        ];
+        let cfg =
+            train::config::TrainConfig::load(&common::repo().join("configs/sim_tiny.toml"), &sets)
+                .unwrap();
+        let summary = train::run::run(&cfg, false, Device::Cpu, false).unwrap();
+        let terms: Vec<(f64, f64)> =
+            train::metrics::MetricsLog::read(&out.join(train::run::METRICS_FILE))
+                .unwrap()
+                .iter()
+                .map(|r| (r["loss"].as_f64().unwrap(), r["visual"].as_f64().unwrap()))
+                .collect();
+        for plot in [train::plots::LOSS_PLOT, train::plots::LR_PLOT] {
+            assert!(out.join(plot).is_file(), "{name}: {plot}");
+        }
+        (summary, terms)
+    };
+    let (off, live) = run("train-cache-off", false, 4);
+    let (on, cached) = run("train-cache-on", true, 4);
+    println!("cache off {live:?}\ncache on  {cached:?}");
+    assert_eq!(live.len(), 4);
+    assert_eq!(
+        live, cached,
+        "the loss sequence must not depend on the cache"
+    );
+    assert!(off.teacher_cache.is_none());
+    let status = on.teacher_cache.unwrap();
+    assert_eq!(status.built.as_deref(), Some("no cache yet"));
+    assert_eq!(status.frames, LeRobotDataset::open(&root).unwrap().len());
+    let (again, _) = run("train-cache-again", true, 1);
+    assert_eq!(again.teacher_cache.unwrap().built, None, "reused");
+}

@@ -1,7 +1,9 @@
 //! From dataset samples to policy inputs: camera images through the VLM's image processor,
 //! instruction through its tokenizer, state and action chunk normalised, CoT text tokenised for
-//! the aux LM (with its end token), and teacher features from the simulator's depth camera.
+//! the aux LM (with its end token), and teacher features from the simulator's depth camera (or
+//! from the teacher-feature cache).
 
+use crate::teacher_cache::TeacherCache;
 use crate::{Result, TrainError};
 use data::normalize::Normalizer;
 use data::sample::Sample;
@@ -21,6 +23,48 @@ pub enum TeacherInput {
         camera: usize,
         teacher: DepthPatchTeacher,
     },
+    /// Features computed earlier, read from a cache by the sample's `teacher_key`.
+    Cached(TeacherCache),
+}
+
+impl TeacherInput {
+    /// The sample camera the teacher reads, if it reads one.
+    pub fn camera(&self) -> Option<usize> {
+        match self {
+            TeacherInput::PackedDepth { camera, .. } => Some(*camera),
+            TeacherInput::None | TeacherInput::Cached(_) => None,
+        }
+    }
+
+    /// Points the teacher at another sample camera (a reader with fewer cameras).
+    pub fn set_camera(&mut self, index: usize) {
+        if let TeacherInput::PackedDepth { camera, .. } = self {
+            *camera = index;
+        }
+    }
+
+    /// (P, d_t) of the features.
+    pub fn dims(&self) -> Option<(i64, i64)> {
+        match self {
+            TeacherInput::None => None,
+            TeacherInput::PackedDepth { teacher, .. } => Some(teacher.dims()),
+            TeacherInput::Cached(cache) => Some(cache.dims()),
+        }
+    }
+
+    /// The teacher's `[P, d_t]` features of one sample (`None` without a teacher).
+    pub fn features_of(&self, s: &Sample) -> Result<Option<Tensor>> {
+        match self {
+            TeacherInput::None => Ok(None),
+            TeacherInput::PackedDepth { camera, teacher } => {
+                let img = s.images.get(*camera).ok_or_else(|| {
+                    TrainError::Input(format!("sample {} has no depth camera {camera}", s.index))
+                })?;
+                Ok(Some(teacher.features(&unpack_depth(img)?)?))
+            }
+            TeacherInput::Cached(cache) => Ok(Some(cache.features(&s.teacher_key)?)),
+        }
+    }
 }
 
 pub struct BatchBuilder {
@@ -107,11 +151,8 @@ impl BatchBuilder {
                 ids.extend(self.cot_end);
             }
             cots.push(ids);
-            if let TeacherInput::PackedDepth { camera, teacher } = &self.teacher {
-                let img = s.images.get(*camera).ok_or_else(|| {
-                    TrainError::Input(format!("sample {} has no depth camera {camera}", s.index))
-                })?;
-                features.push(teacher.features(&unpack_depth(img)?)?);
+            if let Some(f) = self.teacher.features_of(s)? {
+                features.push(f);
             }
         }
         let a = (actions.len() as i64) / (b * self.horizon as i64);

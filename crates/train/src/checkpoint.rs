@@ -65,23 +65,7 @@ impl Checkpointer {
         let tmp = self.dir.join(format!("step-{:08}.tmp", state.step));
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
-        let mut vars: Vec<(String, tch::Tensor)> = vs.variables().into_iter().collect();
-        vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let named: Vec<(&str, &tch::Tensor)> = vars.iter().map(|(k, t)| (k.as_str(), t)).collect();
-        save_safetensors(&tmp.join(POLICY_WEIGHTS), &named, None)?;
-        let opt_state = optimizer.state();
-        let named: Vec<(&str, &tch::Tensor)> =
-            opt_state.iter().map(|(k, t)| (k.as_str(), t)).collect();
-        save_safetensors(&tmp.join(OPTIMIZER), &named, None)?;
-        let json = |v: &serde_json::Value| serde_json::to_string_pretty(v).unwrap_or_default();
-        write_atomic(&tmp.join(POLICY_CONFIG), json(config).as_bytes())?;
-        let state_json =
-            serde_json::to_value(state).map_err(|e| TrainError::Input(e.to_string()))?;
-        for (name, bytes) in extra {
-            write_atomic(&tmp.join(name), bytes)?;
-        }
-        // the trainer state goes last: its presence marks a complete checkpoint
-        write_atomic(&tmp.join(TRAINER_STATE), json(&state_json).as_bytes())?;
+        write_checkpoint_files(&tmp, vs, config, optimizer, state, extra)?;
         let _ = std::fs::remove_dir_all(&final_dir);
         std::fs::rename(&tmp, &final_dir).map_err(|e| TrainError::io(&final_dir, e))?;
         self.prune()?;
@@ -132,6 +116,36 @@ impl Checkpointer {
         }
         Ok(())
     }
+}
+
+/// Writes the files of one checkpoint into the existing directory `dir`: weights, optimizer
+/// moments, config, the `extra` files, and the trainer state last (its presence marks a
+/// complete checkpoint). Callers write into a temporary directory and rename it.
+pub fn write_checkpoint_files(
+    dir: &Path,
+    vs: &VarStore,
+    config: &serde_json::Value,
+    optimizer: &AdamW,
+    state: &TrainerState,
+    extra: &[(&str, &[u8])],
+) -> Result<()> {
+    let mut vars: Vec<(String, tch::Tensor)> = vs.variables().into_iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    let named: Vec<(&str, &tch::Tensor)> = vars.iter().map(|(k, t)| (k.as_str(), t)).collect();
+    save_safetensors(&dir.join(POLICY_WEIGHTS), &named, None)?;
+    let opt_state = optimizer.state();
+    let named: Vec<(&str, &tch::Tensor)> = opt_state.iter().map(|(k, t)| (k.as_str(), t)).collect();
+    save_safetensors(&dir.join(OPTIMIZER), &named, None)?;
+    let json = |v: &serde_json::Value| serde_json::to_string_pretty(v).unwrap_or_default();
+    write_atomic(&dir.join(POLICY_CONFIG), json(config).as_bytes())?;
+    let state_json = serde_json::to_value(state).map_err(|e| TrainError::Input(e.to_string()))?;
+    for (name, bytes) in extra {
+        write_atomic(&dir.join(name), bytes)?;
+    }
+    Ok(write_atomic(
+        &dir.join(TRAINER_STATE),
+        json(&state_json).as_bytes(),
+    )?)
 }
 
 /// Restores weights, optimizer moments and trainer state from a checkpoint directory.

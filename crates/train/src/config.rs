@@ -77,6 +77,19 @@ pub struct DataSection {
     pub max_cot_tokens: usize,
     #[serde(default = "two")]
     pub workers: usize,
+    /// Compute the frozen teacher's features of every frame once, store them in a file and
+    /// memory-map it for the steps after, instead of running the teacher (and decoding its
+    /// camera) at every step. Sound because the teacher reads the recorded frames as they are:
+    /// the image transforms change only what the VLM sees and nothing is randomly augmented. A
+    /// cache made by another teacher, feature shape or dataset version is rebuilt, not used.
+    /// Default true; no effect without `model.teacher`.
+    #[serde(default = "yes")]
+    pub teacher_cache: bool,
+    /// Directory of the teacher cache (one `teacher-<hash>.bin` per teacher config); default
+    /// `<output.dir>/teacher_cache`. Point runs on one dataset at one directory (e.g. next to
+    /// the dataset) to build it once for all of them.
+    #[serde(default)]
+    pub teacher_cache_dir: Option<PathBuf>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -122,6 +135,9 @@ pub struct OutputSection {
     pub log_every: u64,
 }
 
+fn yes() -> bool {
+    true
+}
 fn sixteen() -> i64 {
     16
 }

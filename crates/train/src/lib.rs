@@ -1,6 +1,9 @@
 //! Training DualCoT-VLA: AdamW with parameter groups and checkpointable state ([`optim`]),
 //! warmup + cosine schedule ([`schedule`]), atomic checkpoints with exact resume
-//! ([`checkpoint`]), dataset samples to policy inputs ([`batch`]), JSONL metrics ([`metrics`]) and the step itself ([`step`]).
+//! ([`checkpoint`]), dataset samples to policy inputs ([`batch`]), random
+//! checkpoints for tests and serving ([`init`]), JSONL metrics ([`metrics`]) and
+//! their PNG plots ([`plots`]), the teacher-feature cache ([`teacher_cache`]) and the step itself
+//! ([`step`]).
 
 pub mod aux_pretrain;
 pub mod batch;
@@ -8,10 +11,13 @@ pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod inference;
+pub mod init;
 pub mod metrics;
 pub mod optim;
+pub mod plots;
 pub mod run;
 pub mod schedule;
 pub mod step;
+pub mod teacher_cache;
 
 pub use error::{Result, TrainError};

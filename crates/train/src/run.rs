@@ -10,6 +10,7 @@ use crate::metrics::MetricsLog;
 use crate::optim::{AdamW, AdamWConfig, GroupConfig};
 use crate::schedule::Schedule;
 use crate::step::{policy_parameters, train_step, StepConfig};
+use crate::teacher_cache::{attach, CacheSpec, CacheStatus};
 use crate::{Result, TrainError};
 use data::cot::{CotReader, CotSource};
 use data::dataset::LeRobotDataset;
@@ -22,7 +23,7 @@ use models::qwen3_vl::Qwen3VlConfig;
 use policy::action_head::DitConfig;
 use policy::linguistic_cot::AuxDecoder;
 use policy::sequence::PromptTokens;
-use policy::visual_cot::{DepthPatchTeacher, Teacher};
+use policy::visual_cot::DepthPatchTeacher;
 use policy::{CotMode, DualCotPolicy, PolicyConfig};
 use std::path::PathBuf;
 use std::time::Instant;
@@ -30,6 +31,7 @@ use tch::{Device, Kind};
 
 pub const NORMALIZATION_FILE: &str = "normalization.json";
 pub const RUN_CONFIG_FILE: &str = "train_config.json";
+pub const METRICS_FILE: &str = "metrics.jsonl";
 
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct RunSummary {
@@ -37,6 +39,8 @@ pub struct RunSummary {
     pub final_loss: f64,
     pub checkpoint: PathBuf,
     pub wall_seconds: f64,
+    /// The teacher-feature cache, when one was used.
+    pub teacher_cache: Option<CacheStatus>,
 }
 
 fn input(message: impl Into<String>) -> TrainError {
@@ -101,10 +105,37 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         }
         None => TeacherInput::None,
     };
-    let teacher_dims = match &teacher {
-        TeacherInput::PackedDepth { teacher, .. } => teacher.dims(),
-        TeacherInput::None => (1, 1),
+    let teacher_dims = teacher.dims().unwrap_or((1, 1));
+    let (teacher, teacher_cache) = if cfg.data.teacher_cache {
+        let spec = CacheSpec {
+            dir: cfg
+                .data
+                .teacher_cache_dir
+                .clone()
+                .unwrap_or_else(|| out.join("teacher_cache")),
+            teacher: serde_json::to_value(&cfg.model.teacher).unwrap_or_default(),
+            action: cfg.data.action.clone(),
+            workers: cfg.data.workers,
+        };
+        attach(&ds, &mut cameras, cfg.data.cameras.len(), teacher, &spec)?
+    } else {
+        (teacher, None)
     };
+    if let Some(c) = &teacher_cache {
+        match &c.built {
+            Some(why) => println!(
+                "teacher cache: built {} ({} frames, {:.1} s; {why})",
+                c.path.display(),
+                c.frames,
+                c.seconds
+            ),
+            None => println!(
+                "teacher cache: reusing {} ({} frames)",
+                c.path.display(),
+                c.frames
+            ),
+        }
+    }
     let horizon = cfg.model.horizon as usize;
     let cot_source = match &cfg.data.cot_column {
         Some(c) => CotSource::Text { column: c.clone() },
@@ -289,7 +320,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
             .map_err(|e| TrainError::io(&p, e))
     })
     .collect::<Result<_>>()?;
-    let mut metrics = MetricsLog::open(&out.join("metrics.jsonl"))?;
+    let mut metrics = MetricsLog::open(&out.join(METRICS_FILE))?;
 
     let loader = LoaderConfig {
         batch_size: o.batch_size,
@@ -383,14 +414,17 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
             } else {
                 last_loss = report.loss;
             }
-            let samples_per_s = (o.batch_size * o.grad_accumulation) as f64
-                / last_step.elapsed().as_secs_f64().max(1e-9);
+            // wall time since the previous step ended: loading, batching and the step itself
+            let step_seconds = last_step.elapsed().as_secs_f64().max(1e-9);
+            let samples_per_s = (o.batch_size * o.grad_accumulation) as f64 / step_seconds;
             last_step = Instant::now();
             if step.is_multiple_of(cfg.output.log_every) || step == o.steps {
                 let mut record = serde_json::to_value(&report).unwrap_or_default();
                 record["lr_vlm"] = serde_json::json!(o.lr_vlm * report.lr_factor);
+                record["lr_cot"] = serde_json::json!(o.lr_cot * report.lr_factor);
                 record["lr_head"] = serde_json::json!(o.lr_head * report.lr_factor);
                 record["samples_per_s"] = serde_json::json!(samples_per_s);
+                record["step_ms"] = serde_json::json!(step_seconds * 1e3);
                 if let Err(e) = metrics.log(&record) {
                     error = Some(e);
                     return Ok(Flow::Stop);
@@ -414,6 +448,10 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                         return Ok(Flow::Stop);
                     }
                 }
+                // plots are a view of metrics.jsonl: a failure is reported, not fatal
+                if let Err(e) = crate::plots::plot_metrics(&out.join(METRICS_FILE), out) {
+                    eprintln!("step {step}: plots not written: {e}");
+                }
             }
             Ok(if step >= o.steps {
                 Flow::Stop
@@ -434,5 +472,6 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         final_loss: last_loss,
         checkpoint: last_ckpt,
         wall_seconds: start.elapsed().as_secs_f64(),
+        teacher_cache,
     })
 }

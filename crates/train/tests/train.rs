@@ -402,3 +402,46 @@ fn aux_lm_pretraining_learns_the_cot_corpus_and_round_trips() {
         "saved checkpoint reproduces the model"
     );
 }
+
+#[test]
+fn plots_show_the_logged_curves() {
+    use train::plots::{loss_chart, lr_chart, write_plots, LOSS_PLOT, LR_PLOT};
+    let records = |action: f64| -> Vec<serde_json::Value> {
+        (0..20)
+            .map(|k| {
+                serde_json::json!({"step": k, "loss": 1.0, "action": action, "visual": 0.01,
+                    "linguistic": null, "lr_vlm": 1e-4, "lr_cot": 5e-4, "lr_head": 1e-3})
+            })
+            .collect()
+    };
+    let out = scratch("plots");
+    assert!(
+        write_plots(&[], &out).unwrap().is_empty(),
+        "nothing to plot yet"
+    );
+    let written = write_plots(&records(0.1), &out).unwrap();
+    assert_eq!(written, [out.join(LOSS_PLOT), out.join(LR_PLOT)]);
+    let loss = image::open(out.join(LOSS_PLOT)).unwrap().to_rgb8();
+    assert_eq!(loss.dimensions(), (720, 420));
+    // each curve lies on the row of its value (log axis), in its colour; no linguistic curve
+    let chart = loss_chart(&records(0.1));
+    assert_eq!(chart.series.len(), 3);
+    let frame = chart.frame();
+    for (series, value) in chart.series.iter().zip([1.0, 0.1, 0.01]) {
+        let (x, y) = frame.to_pixel(10.0, value).unwrap();
+        assert_eq!(
+            loss.get_pixel(x as u32, y as u32).0,
+            series.color,
+            "{} at {value}",
+            series.label
+        );
+    }
+    let lr = image::open(out.join(LR_PLOT)).unwrap().to_rgb8();
+    let chart = lr_chart(&records(0.1));
+    let (x, y) = chart.frame().to_pixel(10.0, 1e-3).unwrap();
+    assert_eq!(lr.get_pixel(x as u32, y as u32).0, chart.series[2].color);
+    // other data, other picture
+    write_plots(&records(0.3), &out).unwrap();
+    let moved = image::open(out.join(LOSS_PLOT)).unwrap().to_rgb8();
+    assert_ne!(moved, loss);
+}
