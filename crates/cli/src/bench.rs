@@ -17,6 +17,8 @@ pub enum Which {
     Policy(PolicyArgs),
     /// Video decode speed and loader throughput on a synthetic two-camera dataset.
     Loader(LoaderArgs),
+    /// Training throughput (ms/step, samples/s) with the teacher-feature cache off and on.
+    Train(crate::bench_train::TrainBenchArgs),
 }
 
 #[derive(clap::Args)]
@@ -91,6 +93,7 @@ pub fn run(which: Which) -> Result<()> {
         Which::Vlm(args) => vlm(&args),
         Which::Policy(args) => policy_latency(&args),
         Which::Loader(args) => loader_throughput(&args),
+        Which::Train(args) => crate::bench_train::run(&args),
     }
 }
 

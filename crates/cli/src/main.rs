@@ -2,8 +2,10 @@
 //! library crates.
 
 mod bench;
+mod bench_train;
 mod data_cmd;
 mod demo;
+mod init_cmd;
 mod serve_cmd;
 mod sim_cmd;
 mod sim_policy;
@@ -31,6 +33,8 @@ enum Command {
     Demo(demo::DemoArgs),
     /// Train a DualCoT-VLA policy on a LeRobot dataset.
     Train(train_cmd::TrainArgs),
+    /// Write a randomly initialised policy checkpoint (tests, serving smoke tests, benchmarks).
+    Init(init_cmd::InitArgs),
     /// Serve a checkpoint over the openpi websocket protocol.
     Serve(serve_cmd::ServeArgs),
     /// Run a Qwen3-VL checkpoint on one image + prompt and save the tensors.
@@ -77,6 +81,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Demo(args) => demo::run(&args),
         Command::VlmForward(args) => vlm_forward::run(&args),
         Command::Train(args) => train_cmd::run(&args),
+        Command::Init(args) => init_cmd::run(&args),
         Command::Serve(args) => serve_cmd::run(&args),
         Command::Bench { which } => bench::run(which),
         Command::Data { which } => data_cmd::run(which),

@@ -1,0 +1,163 @@
+//! `dualcot bench train`: training throughput (ms/step, samples/s) of a preset config on a
+//! recorded dataset, with the teacher-feature cache off and on, alternating in the same run.
+//! Each step's time is what `dualcot train` logs as `step_ms` (loading + batching + the step).
+
+use anyhow::{bail, Context, Result};
+use models::bench::Timings;
+use std::path::{Path, PathBuf};
+use train::config::TrainConfig;
+
+#[derive(clap::Args)]
+pub struct TrainBenchArgs {
+    /// Training config (TOML); its model is what gets timed.
+    #[arg(long, default_value = "configs/sim_tiny.toml")]
+    config: PathBuf,
+    /// A LeRobot dataset; default: one expert episode per task of the `goal` suite, recorded
+    /// with `dualcot sim record` into a temporary directory.
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Timed steps per run (after the warm-up).
+    #[arg(long, default_value_t = 20)]
+    steps: u64,
+    #[arg(long, default_value_t = 3)]
+    warmup: u64,
+    #[arg(long, default_value_t = 8)]
+    batch_size: usize,
+    /// Runs per mode (off, on, then on, off, ...).
+    #[arg(long, default_value_t = 1)]
+    rounds: usize,
+    /// CPU threads for libtorch.
+    #[arg(long, default_value_t = 2)]
+    threads: i32,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// More config overrides, as `dualcot train --set`.
+    #[arg(long = "set")]
+    overrides: Vec<String>,
+    /// Print one JSON object as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Per-step milliseconds after the warm-up, from a run's metrics.
+fn step_times(out: &Path, warmup: u64) -> Result<Vec<f64>> {
+    let records = train::metrics::MetricsLog::read(&out.join(train::run::METRICS_FILE))?;
+    Ok(records
+        .iter()
+        .filter(|r| r["step"].as_u64().is_some_and(|s| s >= warmup))
+        .filter_map(|r| r["step_ms"].as_f64())
+        .collect())
+}
+
+pub fn run(args: &TrainBenchArgs) -> Result<()> {
+    if args.steps == 0 || args.rounds == 0 {
+        bail!("--steps and --rounds must be positive");
+    }
+    let device = models::pipeline::parse_device(&args.device)?;
+    tch::set_num_threads(args.threads);
+    let scratch = std::env::temp_dir().join(format!("dualcot-bench-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&scratch);
+    let dataset = match &args.dataset {
+        Some(d) => d.clone(),
+        None => {
+            let d = scratch.join("demos");
+            crate::sim_record::record(&d, "goal", 1, 64, 0.05, 0, false)
+                .context("recording the benchmark's dataset")?;
+            d
+        }
+    };
+    let frames = data::dataset::LeRobotDataset::open(&dataset)?.len();
+    let mut times: [Vec<f64>; 2] = [vec![], vec![]];
+    let mut cache_build: Option<train::teacher_cache::CacheStatus> = None;
+    for round in 0..args.rounds {
+        // alternate which mode goes first, so warm-up effects do not favour one
+        let order = if round % 2 == 0 { [0, 1] } else { [1, 0] };
+        for mode in order {
+            let cached = mode == 1;
+            let out = scratch.join(format!("run-{round}-{}", if cached { "on" } else { "off" }));
+            let mut sets = vec![
+                format!("data.dataset={}", dataset.display()),
+                format!("output.dir={}", out.display()),
+                format!("optim.steps={}", args.warmup + args.steps),
+                format!("optim.batch_size={}", args.batch_size),
+                "output.log_every=1".into(),
+                format!("output.checkpoint_every={}", args.warmup + args.steps),
+                "model.aux_pretrain_steps=10".into(),
+                format!("data.teacher_cache={cached}"),
+                format!("data.teacher_cache_dir={}", scratch.join("cache").display()),
+            ];
+            sets.extend(args.overrides.iter().cloned());
+            let cfg = TrainConfig::load(&args.config, &sets)?;
+            if cached && cfg.model.teacher.is_none() {
+                bail!(
+                    "{}: the config has no teacher to cache",
+                    args.config.display()
+                );
+            }
+            let summary = train::run::run(&cfg, false, device, false)?;
+            if let Some(c) = summary.teacher_cache.filter(|c| c.built.is_some()) {
+                cache_build = Some(c);
+            }
+            times[mode].extend(step_times(&out, args.warmup)?);
+        }
+    }
+    let [off, on] = times.map(Timings::from_samples);
+    let samples_per_s = |t: &Timings| args.batch_size as f64 * 1e3 / t.median_ms;
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    println!(
+        "training throughput: {}, batch {}, {} timed steps after {} warm-up per run, {} round(s); \
+         dataset {} ({frames} frames); {device:?}, {} libtorch threads, {cores} cores",
+        args.config.display(),
+        args.batch_size,
+        args.steps,
+        args.warmup,
+        args.rounds,
+        dataset.display(),
+        args.threads
+    );
+    println!("| teacher cache | median ms/step | p10 | p90 | samples/s | steps |");
+    println!("|---|---|---|---|---|---|");
+    for (label, t) in [("off", &off), ("on", &on)] {
+        println!(
+            "| {label} | {:.1} | {:.1} | {:.1} | {:.2} | {} |",
+            t.median_ms,
+            t.p10_ms,
+            t.p90_ms,
+            samples_per_s(t),
+            t.runs
+        );
+    }
+    let ratio = samples_per_s(&on) / samples_per_s(&off);
+    println!(
+        "cache on / off: {ratio:.3}x samples/s, {:.1} ms saved per step",
+        off.median_ms - on.median_ms
+    );
+    if let Some(c) = &cache_build {
+        let bytes = std::fs::metadata(&c.path).map_or(0, |m| m.len());
+        println!(
+            "the cache was built once: {} frames in {:.2} s, {:.1} MB",
+            c.frames,
+            c.seconds,
+            bytes as f64 / 1e6
+        );
+    }
+    if args.json {
+        let summary = serde_json::json!({
+            "config": args.config,
+            "batch_size": args.batch_size,
+            "frames": frames,
+            "device": format!("{device:?}"),
+            "threads": args.threads,
+            "cores": cores,
+            "cache_off": off,
+            "cache_on": on,
+            "samples_per_s_off": samples_per_s(&off),
+            "samples_per_s_on": samples_per_s(&on),
+            "ratio_on_over_off": ratio,
+            "cache_build_seconds": cache_build.as_ref().map(|c| c.seconds),
+        });
+        println!("{summary}");
+    }
+    let _ = std::fs::remove_dir_all(&scratch);
+    Ok(())
+}
