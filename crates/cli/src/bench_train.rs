@@ -1,10 +1,11 @@
 //! `dualcot bench train`: training throughput (ms/step, samples/s) of a preset config on a
 //! recorded dataset, with the teacher-feature cache off and on, alternating in the same run.
-//! Each step's time is what `dualcot train` logs as `step_ms` (loading + batching + the step).
+//! Each step's time is what `dualcot train` logs as `step_ms` (loading + batching + the step);
+//! `batch_ms` is the batching part on the training thread, where the live teacher runs.
 
 use anyhow::{bail, Context, Result};
 use models::bench::Timings;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use train::config::TrainConfig;
 
 #[derive(clap::Args)]
@@ -39,14 +40,14 @@ pub struct TrainBenchArgs {
     json: bool,
 }
 
-/// Per-step milliseconds after the warm-up, from a run's metrics.
-fn step_times(out: &Path, warmup: u64) -> Result<Vec<f64>> {
-    let records = train::metrics::MetricsLog::read(&out.join(train::run::METRICS_FILE))?;
-    Ok(records
+/// A per-step time (`step_ms`, `batch_ms`) of every step after the warm-up, from a run's
+/// metrics.
+fn per_step(records: &[serde_json::Value], field: &str, warmup: u64) -> Vec<f64> {
+    records
         .iter()
         .filter(|r| r["step"].as_u64().is_some_and(|s| s >= warmup))
-        .filter_map(|r| r["step_ms"].as_f64())
-        .collect())
+        .filter_map(|r| r[field].as_f64())
+        .collect()
 }
 
 pub fn run(args: &TrainBenchArgs) -> Result<()> {
@@ -67,7 +68,8 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
         }
     };
     let frames = data::dataset::LeRobotDataset::open(&dataset)?.len();
-    let mut times: [Vec<f64>; 2] = [vec![], vec![]];
+    // [mode][step_ms, batch_ms]
+    let mut times: [[Vec<f64>; 2]; 2] = Default::default();
     let mut cache_build: Option<train::teacher_cache::CacheStatus> = None;
     for round in 0..args.rounds {
         // alternate which mode goes first, so warm-up effects do not favour one
@@ -98,10 +100,13 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
             if let Some(c) = summary.teacher_cache.filter(|c| c.built.is_some()) {
                 cache_build = Some(c);
             }
-            times[mode].extend(step_times(&out, args.warmup)?);
+            let records = train::metrics::MetricsLog::read(&out.join(train::run::METRICS_FILE))?;
+            for (k, field) in ["step_ms", "batch_ms"].into_iter().enumerate() {
+                times[mode][k].extend(per_step(&records, field, args.warmup));
+            }
         }
     }
-    let [off, on] = times.map(Timings::from_samples);
+    let [[off, off_batch], [on, on_batch]] = times.map(|m| m.map(Timings::from_samples));
     let samples_per_s = |t: &Timings| args.batch_size as f64 * 1e3 / t.median_ms;
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     println!(
@@ -115,22 +120,27 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
         dataset.display(),
         args.threads
     );
-    println!("| teacher cache | median ms/step | p10 | p90 | samples/s | steps |");
-    println!("|---|---|---|---|---|---|");
-    for (label, t) in [("off", &off), ("on", &on)] {
+    println!(
+        "| teacher cache | median ms/step | p10 | p90 | samples/s | batching ms/step | steps |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for (label, t, b) in [("off", &off, &off_batch), ("on", &on, &on_batch)] {
         println!(
-            "| {label} | {:.1} | {:.1} | {:.1} | {:.2} | {} |",
+            "| {label} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} | {} |",
             t.median_ms,
             t.p10_ms,
             t.p90_ms,
             samples_per_s(t),
+            b.median_ms,
             t.runs
         );
     }
     let ratio = samples_per_s(&on) / samples_per_s(&off);
     println!(
-        "cache on / off: {ratio:.3}x samples/s, {:.1} ms saved per step",
-        off.median_ms - on.median_ms
+        "cache on / off: {ratio:.3}x samples/s; saved per step (medians): {:.1} ms of the step, \
+         {:.2} ms of the batching (images, tokens, teacher features on the training thread)",
+        off.median_ms - on.median_ms,
+        off_batch.median_ms - on_batch.median_ms
     );
     if let Some(c) = &cache_build {
         let bytes = std::fs::metadata(&c.path).map_or(0, |m| m.len());
@@ -151,6 +161,8 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
             "cores": cores,
             "cache_off": off,
             "cache_on": on,
+            "batching_off": off_batch,
+            "batching_on": on_batch,
             "samples_per_s_off": samples_per_s(&off),
             "samples_per_s_on": samples_per_s(&on),
             "ratio_on_over_off": ratio,

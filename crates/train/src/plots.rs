@@ -22,7 +22,7 @@ const LOSSES: [(&str, &str, [u8; 3]); 4] = [
 ];
 const LRS: [(&str, &str, [u8; 3]); 3] = [
     ("lr_vlm", "vlm", [66, 133, 244]),
-    ("lr_cot", "queries + projectors", [52, 168, 83]),
+    ("lr_cot", "queries/projectors", [52, 168, 83]),
     ("lr_head", "action head", [234, 67, 53]),
 ];
 

@@ -362,6 +362,8 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         };
     let mut error: Option<TrainError> = None;
     let mut last_step = Instant::now();
+    // main-thread time turning samples into tensors (images, tokens, teacher features)
+    let mut batch_seconds = 0.0;
     while step < o.steps && error.is_none() {
         let micro = step * o.grad_accumulation as u64 + pending.len() as u64;
         let (epoch, first) = (
@@ -369,7 +371,10 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
             (micro % per_epoch as u64) as usize,
         );
         run_epoch(&reader, &loader, epoch, first, |_, samples| {
-            match builder.build(&samples) {
+            let built = Instant::now();
+            let batch = builder.build(&samples);
+            batch_seconds += built.elapsed().as_secs_f64();
+            match batch {
                 Ok(b) => pending.push(b),
                 Err(e) => {
                     error = Some(e);
@@ -417,6 +422,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
             // wall time since the previous step ended: loading, batching and the step itself
             let step_seconds = last_step.elapsed().as_secs_f64().max(1e-9);
             let samples_per_s = (o.batch_size * o.grad_accumulation) as f64 / step_seconds;
+            let batch_ms = std::mem::take(&mut batch_seconds) * 1e3;
             last_step = Instant::now();
             if step.is_multiple_of(cfg.output.log_every) || step == o.steps {
                 let mut record = serde_json::to_value(&report).unwrap_or_default();
@@ -425,6 +431,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                 record["lr_head"] = serde_json::json!(o.lr_head * report.lr_factor);
                 record["samples_per_s"] = serde_json::json!(samples_per_s);
                 record["step_ms"] = serde_json::json!(step_seconds * 1e3);
+                record["batch_ms"] = serde_json::json!(batch_ms);
                 if let Err(e) = metrics.log(&record) {
                     error = Some(e);
                     return Ok(Flow::Stop);
