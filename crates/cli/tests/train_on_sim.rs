@@ -28,8 +28,12 @@ fn fixtures() -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../fixtures"))
 }
 
+/// Training seeds libtorch's global RNG: tests of this binary that train take turns.
+static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn trains_on_a_recorded_dataset_with_a_tiny_hf_checkpoint() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
     let root = common::tmp("train-on-sim");
     common::record_goal_demos(&root);
     let ds = LeRobotDataset::open(&root).unwrap();
@@ -186,6 +190,7 @@ fn trains_on_a_recorded_dataset_with_a_tiny_hf_checkpoint() {
 /// run on the same cache directory reuses the cache.
 #[test]
 fn teacher_cache_on_and_off_give_the_same_losses() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
     let root = common::tmp("train-cache-demos");
     common::record_goal_demos(&root);
     let cache_dir = common::tmp("train-cache-dir");

@@ -8,8 +8,9 @@
 //!
 //! File layout (little-endian): a 64-byte preamble (`MAGIC`, format version, header offset,
 //! header length), the rows `f32 [frames, P, d_t]` in dataset order from byte 64, then the JSON
-//! header (key, frame count, the frames' keys in row order). It is written to `<file>.tmp` and
-//! renamed when complete, so a crash mid-write never leaves a file that looks finished.
+//! header (key, frame count, the frames' keys in row order). It is written to
+//! `<file>.tmp.<pid>` and renamed when complete, so a crash mid-write never leaves a file that
+//! looks finished.
 
 use crate::batch::TeacherInput;
 use crate::{Result, TrainError};
@@ -229,8 +230,9 @@ impl TeacherCache {
         if let Some(dir) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| TrainError::io(dir, e))?;
         }
+        // a name of this process's own, so two runs building one cache cannot mix their bytes
         let mut tmp = path.as_os_str().to_owned();
-        tmp.push(".tmp");
+        tmp.push(format!(".tmp.{}", std::process::id()));
         let tmp = PathBuf::from(tmp);
         let written = Self::write(&tmp, key, reader, workers, features);
         if let Err(e) = written {

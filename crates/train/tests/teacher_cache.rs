@@ -53,6 +53,15 @@ fn live(t: &PooledProjectionTeacher) -> impl Fn(&Sample) -> train::Result<Tensor
     move |s: &Sample| Ok(t.features(&to_chw_tensor(&s.images[0]).unwrap())?)
 }
 
+fn files_in(dir: &std::path::Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    names
+}
+
 fn all_samples(r: &SampleReader) -> Vec<Sample> {
     r.samples(&(0..r.dataset.len()).collect::<Vec<_>>())
         .unwrap()
