@@ -27,8 +27,9 @@ pub struct TrainBenchArgs {
     /// Runs per mode (off, on, then on, off, ...).
     #[arg(long, default_value_t = 1)]
     rounds: usize,
-    /// CPU threads for libtorch.
-    #[arg(long, default_value_t = 2)]
+    /// CPU threads for libtorch. One by default: on a shared machine, a libtorch thread that
+    /// gets descheduled stalls the others at every barrier and the step times scatter by 10x.
+    #[arg(long, default_value_t = 1)]
     threads: i32,
     #[arg(long, default_value = "cpu")]
     device: String,

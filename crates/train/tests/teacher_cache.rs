@@ -77,8 +77,9 @@ fn cached_features_equal_live_features_bit_for_bit() {
     let (cache, status) = TeacherCache::open_or_build(&path, &k, &r, 2, &live(&teacher)).unwrap();
     assert_eq!(status.built.as_deref(), Some("no cache yet"));
     assert_eq!((cache.len(), cache.dims()), (12, (4, 8)));
-    assert!(
-        !path.with_extension("bin.tmp").exists(),
+    assert_eq!(
+        files_in(&f.dir.join("cache")),
+        ["t.bin"],
         "temp file renamed"
     );
     drop(cache);
@@ -182,9 +183,6 @@ fn truncated_or_foreign_files_are_reported_then_rebuilt() {
         .unwrap()
         .to_string();
     assert!(err.contains("expected [4, 9]"), "{err}");
-    assert!(
-        !path.with_extension("bin.tmp").exists(),
-        "no temp file left"
-    );
+    assert_eq!(files_in(&f.dir), ["ds", "t.bin"], "no temp file left");
     assert!(TeacherCache::open(&path, &k).is_err(), "old file untouched");
 }
