@@ -1,6 +1,7 @@
 //! `dualcot train`: a whole run from a [`TrainConfig`] — dataset, normalisation, VLM checkpoint,
-//! aux LM (loaded or pretrained), teacher, policy, optimizer; then steps with a progress bar,
-//! JSONL metrics, periodic atomic checkpoints, and `--resume` from the newest one.
+//! aux LM (loaded or pretrained), teacher (or its feature cache), policy, optimizer; then steps
+//! with a progress bar, JSONL metrics, periodic atomic checkpoints with PNG plots next to them,
+//! and `--resume` from the newest one.
 
 use crate::aux_pretrain::{pretrain_aux_lm, save_aux_lm, PretrainConfig};
 use crate::batch::{BatchBuilder, TeacherInput};
