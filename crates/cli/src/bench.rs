@@ -21,6 +21,8 @@ pub enum Which {
     Serve(crate::bench_serve::ServeBenchArgs),
     /// The Depth Anything 3 encoder forward, against the depth-anything-3 package.
     Da3(crate::bench_da3::Args),
+    /// Training throughput (ms/step, samples/s) with the teacher-feature cache off and on.
+    Train(crate::bench_train::TrainBenchArgs),
 }
 
 #[derive(clap::Args)]
@@ -97,6 +99,7 @@ pub fn run(which: Which) -> Result<()> {
         Which::Loader(args) => loader_throughput(&args),
         Which::Serve(args) => crate::bench_serve::run(&args),
         Which::Da3(args) => crate::bench_da3::run(&args),
+        Which::Train(args) => crate::bench_train::run(&args),
     }
 }
 

@@ -1,0 +1,176 @@
+//! `dualcot bench train`: training throughput (ms/step, samples/s) of a preset config on a
+//! recorded dataset, with the teacher-feature cache off and on, alternating in the same run.
+//! Each step's time is what `dualcot train` logs as `step_ms` (loading + batching + the step);
+//! `batch_ms` is the batching part on the training thread, where the live teacher runs.
+
+use anyhow::{bail, Context, Result};
+use models::bench::Timings;
+use std::path::PathBuf;
+use train::config::TrainConfig;
+
+#[derive(clap::Args)]
+pub struct TrainBenchArgs {
+    /// Training config (TOML); its model is what gets timed.
+    #[arg(long, default_value = "configs/sim_tiny.toml")]
+    config: PathBuf,
+    /// A LeRobot dataset; default: one expert episode per task of the `goal` suite, recorded
+    /// with `dualcot sim record` into a temporary directory.
+    #[arg(long)]
+    dataset: Option<PathBuf>,
+    /// Timed steps per run (after the warm-up).
+    #[arg(long, default_value_t = 20)]
+    steps: u64,
+    #[arg(long, default_value_t = 3)]
+    warmup: u64,
+    #[arg(long, default_value_t = 8)]
+    batch_size: usize,
+    /// Runs per mode (off, on, then on, off, ...).
+    #[arg(long, default_value_t = 1)]
+    rounds: usize,
+    /// CPU threads for libtorch. One by default: on a shared machine, a libtorch thread that
+    /// gets descheduled stalls the others at every barrier and the step times scatter by 10x.
+    #[arg(long, default_value_t = 1)]
+    threads: i32,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// More config overrides, as `dualcot train --set`.
+    #[arg(long = "set")]
+    overrides: Vec<String>,
+    /// Print one JSON object as the last line.
+    #[arg(long)]
+    json: bool,
+}
+
+/// A per-step time (`step_ms`, `batch_ms`) of every step after the warm-up, from a run's
+/// metrics.
+fn per_step(records: &[serde_json::Value], field: &str, warmup: u64) -> Vec<f64> {
+    records
+        .iter()
+        .filter(|r| r["step"].as_u64().is_some_and(|s| s >= warmup))
+        .filter_map(|r| r[field].as_f64())
+        .collect()
+}
+
+pub fn run(args: &TrainBenchArgs) -> Result<()> {
+    if args.steps == 0 || args.rounds == 0 {
+        bail!("--steps and --rounds must be positive");
+    }
+    let device = models::pipeline::parse_device(&args.device)?;
+    tch::set_num_threads(args.threads);
+    let scratch = std::env::temp_dir().join(format!("dualcot-bench-train-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&scratch);
+    let dataset = match &args.dataset {
+        Some(d) => d.clone(),
+        None => {
+            let d = scratch.join("demos");
+            crate::sim_record::record(&d, "goal", 1, 64, 0.05, 0, false)
+                .context("recording the benchmark's dataset")?;
+            d
+        }
+    };
+    let frames = data::dataset::LeRobotDataset::open(&dataset)?.len();
+    // [mode][step_ms, batch_ms]
+    let mut times: [[Vec<f64>; 2]; 2] = Default::default();
+    let mut cache_build: Option<train::teacher_cache::CacheStatus> = None;
+    for round in 0..args.rounds {
+        // alternate which mode goes first, so warm-up effects do not favour one
+        let order = if round % 2 == 0 { [0, 1] } else { [1, 0] };
+        for mode in order {
+            let cached = mode == 1;
+            let out = scratch.join(format!("run-{round}-{}", if cached { "on" } else { "off" }));
+            let mut sets = vec![
+                format!("data.dataset={}", dataset.display()),
+                format!("output.dir={}", out.display()),
+                format!("optim.steps={}", args.warmup + args.steps),
+                format!("optim.batch_size={}", args.batch_size),
+                "output.log_every=1".into(),
+                format!("output.checkpoint_every={}", args.warmup + args.steps),
+                "model.aux_pretrain_steps=10".into(),
+                format!("data.teacher_cache={cached}"),
+                format!("data.teacher_cache_dir={}", scratch.join("cache").display()),
+            ];
+            sets.extend(args.overrides.iter().cloned());
+            let cfg = TrainConfig::load(&args.config, &sets)?;
+            if cached && cfg.model.teacher.is_none() {
+                bail!(
+                    "{}: the config has no teacher to cache",
+                    args.config.display()
+                );
+            }
+            let summary = train::run::run(&cfg, false, device, false)?;
+            if let Some(c) = summary.teacher_cache.filter(|c| c.built.is_some()) {
+                cache_build = Some(c);
+            }
+            let records = train::metrics::MetricsLog::read(&out.join(train::run::METRICS_FILE))?;
+            for (k, field) in ["step_ms", "batch_ms"].into_iter().enumerate() {
+                times[mode][k].extend(per_step(&records, field, args.warmup));
+            }
+        }
+    }
+    let [[off, off_batch], [on, on_batch]] = times.map(|m| m.map(Timings::from_samples));
+    let samples_per_s = |t: &Timings| args.batch_size as f64 * 1e3 / t.median_ms;
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    println!(
+        "training throughput: {}, batch {}, {} timed steps after {} warm-up per run, {} round(s); \
+         dataset {} ({frames} frames); {device:?}, {} libtorch threads, {cores} cores",
+        args.config.display(),
+        args.batch_size,
+        args.steps,
+        args.warmup,
+        args.rounds,
+        dataset.display(),
+        args.threads
+    );
+    println!(
+        "| teacher cache | median ms/step | p10 | p90 | samples/s | batching ms/step | steps |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for (label, t, b) in [("off", &off, &off_batch), ("on", &on, &on_batch)] {
+        println!(
+            "| {label} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} | {} |",
+            t.median_ms,
+            t.p10_ms,
+            t.p90_ms,
+            samples_per_s(t),
+            b.median_ms,
+            t.runs
+        );
+    }
+    let ratio = samples_per_s(&on) / samples_per_s(&off);
+    println!(
+        "cache on / off: {ratio:.3}x samples/s; saved per step (medians): {:.1} ms of the step, \
+         {:.2} ms of the batching (images, tokens, teacher features on the training thread)",
+        off.median_ms - on.median_ms,
+        off_batch.median_ms - on_batch.median_ms
+    );
+    if let Some(c) = &cache_build {
+        let bytes = std::fs::metadata(&c.path).map_or(0, |m| m.len());
+        println!(
+            "the cache was built once: {} frames in {:.2} s, {:.1} MB",
+            c.frames,
+            c.seconds,
+            bytes as f64 / 1e6
+        );
+    }
+    if args.json {
+        let summary = serde_json::json!({
+            "config": args.config,
+            "batch_size": args.batch_size,
+            "frames": frames,
+            "device": format!("{device:?}"),
+            "threads": args.threads,
+            "cores": cores,
+            "cache_off": off,
+            "cache_on": on,
+            "batching_off": off_batch,
+            "batching_on": on_batch,
+            "samples_per_s_off": samples_per_s(&off),
+            "samples_per_s_on": samples_per_s(&on),
+            "ratio_on_over_off": ratio,
+            "cache_build_seconds": cache_build.as_ref().map(|c| c.seconds),
+        });
+        println!("{summary}");
+    }
+    let _ = std::fs::remove_dir_all(&scratch);
+    Ok(())
+}
