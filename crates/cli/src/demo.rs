@@ -111,7 +111,9 @@ impl Rates {
                 Ok((name.clone(), r))
             })
             .collect::<Result<Vec<_>>>()?;
-        let overall = v["overall"].as_f64().context("no `overall` in the summary")?;
+        let overall = v["overall"]
+            .as_f64()
+            .context("no `overall` in the summary")?;
         let order = |n: &str| sim::Suite::ALL.iter().position(|s| s.name() == n);
         let mut suites = suites;
         suites.sort_by_key(|(n, _)| order(n));
@@ -149,7 +151,11 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     } else {
         vec![CotMode::Both]
     };
-    let per_variant = if args.jobs <= 1 { 2 * variants.len() } else { 1 };
+    let per_variant = if args.jobs <= 1 {
+        2 * variants.len()
+    } else {
+        1
+    };
     let stages = 2 + per_variant;
     let mut stage = 0;
     let mut next = |what: String| {
@@ -195,7 +201,10 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         let name = mode_name(mode);
         let mut o = vec![
             format!("data.dataset={}", demos.display()),
-            format!("output.dir={}", args.out.join(format!("train-{name}")).display()),
+            format!(
+                "output.dir={}",
+                args.out.join(format!("train-{name}")).display()
+            ),
             format!("optim.steps={}", args.steps),
             format!("optim.seed={}", args.seed),
             format!("model.cot={name}"),
@@ -248,7 +257,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                     let Some(mode) = queue.lock().map(|mut q| q.pop()).ok().flatten() else {
                         return;
                     };
-                    let r = variant_in_children(&exe, &config_path, &train_overrides(mode), mode, args);
+                    let r =
+                        variant_in_children(&exe, &config_path, &train_overrides(mode), mode, args);
                     if let Ok(mut d) = done.lock() {
                         d.push((mode, r));
                     }
@@ -357,7 +367,10 @@ fn variant_in_children(
         train.args(["--set", o]);
     }
     let stdout = run("train", &mut train)?;
-    println!("      cot = {name}: {}", stdout.lines().last().unwrap_or("trained"));
+    println!(
+        "      cot = {name}: {}",
+        stdout.lines().last().unwrap_or("trained")
+    );
     let mut eval = std::process::Command::new(exe);
     eval.args(["sim", "eval", "--json", "--policy"])
         .arg(args.out.join(format!("train-{name}")))

@@ -2,8 +2,8 @@
 //! library crates.
 
 mod bench;
-mod bench_serve;
 mod bench_da3;
+mod bench_serve;
 mod bench_train;
 mod data_cmd;
 mod demo;
