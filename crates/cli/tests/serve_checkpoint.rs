@@ -6,9 +6,7 @@ mod common;
 mod openpi_venv;
 
 use common::{dualcot, tmp};
-use std::net::TcpStream;
-use std::process::Stdio;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 #[test]
 fn served_checkpoint_answers_the_real_openpi_client() {
@@ -42,24 +40,7 @@ fn served_checkpoint_answers_the_real_openpi_client() {
         String::from_utf8_lossy(&trained.stderr)
     );
 
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let mut server = dualcot()
-        .args(["serve", "--checkpoint"])
-        .arg(&out)
-        .args(["--port", &port.to_string()])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let deadline = Instant::now() + Duration::from_secs(60);
-    while TcpStream::connect(("127.0.0.1", port)).is_err() {
-        assert!(Instant::now() < deadline, "server did not start");
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    let (mut server, port) = common::serve(&out);
     let (ok, text) = openpi_venv::run_script(
         &python,
         &[

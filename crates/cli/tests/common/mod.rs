@@ -1,8 +1,10 @@
 //! Helpers shared by the CLI's end-to-end tests.
 #![allow(dead_code)]
 
+use std::net::TcpStream;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
 
 /// A fresh (emptied) scratch directory in the cargo target dir.
 pub fn tmp(name: &str) -> PathBuf {
@@ -38,4 +40,27 @@ pub fn record_goal_demos(out: &Path) {
         .status()
         .expect("run dualcot sim record");
     assert!(status.success(), "dualcot sim record failed");
+}
+
+/// `dualcot serve --checkpoint DIR` on a free local port, returned once it accepts connections.
+pub fn serve(checkpoint: &Path) -> (Child, u16) {
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let server = dualcot()
+        .args(["serve", "--checkpoint"])
+        .arg(checkpoint)
+        .args(["--port", &port.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while TcpStream::connect(("127.0.0.1", port)).is_err() {
+        assert!(Instant::now() < deadline, "server did not start");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    (server, port)
 }
