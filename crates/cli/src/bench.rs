@@ -164,15 +164,24 @@ fn reference_timing(python: &PathBuf, args: &VlmArgs) -> Result<serde_json::Valu
     }
     let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../python/goldens/bench_transformers.py");
-    let out = Command::new(python)
-        .arg(&script)
+    let mut cmd = Command::new(python);
+    cmd.arg(&script)
         .args(["--config", &args.preset, "--json"])
         .args([
             "--runs",
             &args.timing.runs.to_string(),
             "--threads",
             &args.timing.threads.to_string(),
-        ])
+        ]);
+    reference_json(python, &mut cmd)
+}
+
+/// Runs a Python reference benchmark and reads the JSON object on its last output line.
+pub(crate) fn reference_json(
+    python: &std::path::Path,
+    cmd: &mut Command,
+) -> Result<serde_json::Value> {
+    let out = cmd
         .output()
         .with_context(|| format!("running {}", python.display()))?;
     if !out.status.success() {

@@ -1,7 +1,7 @@
 //! `dualcot bench da3`: the DA3 encoder forward (random weights) against the package's own
 //! `DinoVisionTransformer` timed in the same run (`python/goldens/bench_da3.py`).
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use models::bench::{time_runs, Timings};
 use models::da3::{Da3Config, Da3Encoder, RefViewStrategy};
 use models::pipeline::{parse_device, parse_dtype};
@@ -127,27 +127,14 @@ pub fn run(args: &Args) -> Result<()> {
 
 /// Runs `python/goldens/bench_da3.py` on the same config and shapes; its last line is JSON.
 fn reference(python: &Path, cfg: &Da3Config, args: &Args) -> Result<serde_json::Value> {
-    let out = Command::new(python)
-        .arg(repo().join("python/goldens/bench_da3.py"))
+    let mut cmd = Command::new(python);
+    cmd.arg(repo().join("python/goldens/bench_da3.py"))
         .args(["--config", &serde_json::to_string(cfg)?])
         .args(["--height", &args.height.to_string()])
         .args(["--width", &args.width.to_string()])
         .args(["--views", &args.views.to_string()])
         .args(["--runs", &args.runs.to_string()])
         .args(["--warmup", &args.warmup.to_string()])
-        .args(["--threads", &args.threads.to_string()])
-        .output()
-        .with_context(|| format!("running {}", python.display()))?;
-    if !out.status.success() {
-        bail!(
-            "reference benchmark failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
-        );
-    }
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let last = stdout.lines().last().unwrap_or("");
-    serde_json::from_str(last).with_context(|| format!("reading the reference's JSON `{last}`"))
+        .args(["--threads", &args.threads.to_string()]);
+    crate::bench::reference_json(python, &mut cmd)
 }

@@ -100,7 +100,7 @@ impl Rates {
 
     /// `{"suites": {"<suite>": {"success_rate": r, ...}}, "overall": r}` as `sim eval` prints it.
     fn from_summary(v: &serde_json::Value) -> Result<Self> {
-        let suites = v["suites"]
+        let mut suites = v["suites"]
             .as_object()
             .context("no `suites` in the evaluation summary")?
             .iter()
@@ -115,7 +115,6 @@ impl Rates {
             .as_f64()
             .context("no `overall` in the summary")?;
         let order = |n: &str| sim::Suite::ALL.iter().position(|s| s.name() == n);
-        let mut suites = suites;
         suites.sort_by_key(|(n, _)| order(n));
         Ok(Rates { suites, overall })
     }

@@ -5,7 +5,6 @@ mod common;
 #[path = "../../serve/tests/openpi_venv.rs"]
 mod openpi_venv;
 
-use common::{dualcot, tmp};
 use std::time::Duration;
 
 #[test]
@@ -17,28 +16,7 @@ fn served_checkpoint_answers_the_real_openpi_client() {
             return;
         }
     };
-    let demos = tmp("serve-ckpt-demos");
-    let out = tmp("serve-ckpt-run");
-    common::record_goal_demos(&demos);
-    let trained = dualcot()
-        .args(["train", "--config", "configs/sim_tiny.toml", "--quiet"])
-        .args(["--set", &format!("data.dataset={}", demos.display())])
-        .args(["--set", &format!("output.dir={}", out.display())])
-        .args([
-            "--set",
-            "optim.steps=2",
-            "--set",
-            "optim.batch_size=2",
-            "--set",
-            "model.aux_pretrain_steps=2",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        trained.status.success(),
-        "{}",
-        String::from_utf8_lossy(&trained.stderr)
-    );
+    let out = common::train_tiny_checkpoint("serve-ckpt");
 
     let (mut server, port) = common::serve(&out);
     let (ok, text) = openpi_venv::run_script(

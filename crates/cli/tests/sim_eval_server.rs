@@ -32,23 +32,7 @@ fn checkpoint() -> PathBuf {
 }
 
 fn train_checkpoint() -> PathBuf {
-    let demos = tmp("eval-server-demos");
-    let out = tmp("eval-server-run");
-    common::record_goal_demos(&demos);
-    let trained = dualcot()
-        .args(["train", "--config", "configs/sim_tiny.toml", "--quiet"])
-        .args(["--set", &format!("data.dataset={}", demos.display())])
-        .args(["--set", &format!("output.dir={}", out.display())])
-        .args(["--set", "optim.steps=2", "--set", "optim.batch_size=2"])
-        .args(["--set", "model.aux_pretrain_steps=2"])
-        .output()
-        .unwrap();
-    assert!(
-        trained.status.success(),
-        "{}",
-        String::from_utf8_lossy(&trained.stderr)
-    );
-    out
+    common::train_tiny_checkpoint("eval-server")
 }
 
 struct Served(Child, u16);

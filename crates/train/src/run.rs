@@ -333,23 +333,20 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     let norm_bytes =
         std::fs::read(out.join(NORMALIZATION_FILE)).map_err(|e| TrainError::io(out, e))?;
     // the checkpoint carries what inference needs besides weights
-    let mut carried: Vec<(&str, Vec<u8>)> = [
-        (crate::inference::VLM_CONFIG, "config.json"),
-        (crate::inference::TOKENIZER, "tokenizer.json"),
-        (crate::inference::PREPROCESSOR, "preprocessor_config.json"),
-    ]
-    .into_iter()
-    .map(|(name, src)| {
-        let p = vlm_dir.join(src);
-        std::fs::read(&p)
-            .map(|b| (name, b))
-            .map_err(|e| TrainError::io(&p, e))
-    })
-    .collect::<Result<_>>()?;
-    if let Some(preset) = &cfg.model.vlm_preset {
-        carried[0].1 = models::presets::qwen3_vl_json(preset)?.into_bytes();
-        carried[2].1 = preprocessor_json;
-    }
+    let read = |name: &str| {
+        let p = vlm_dir.join(name);
+        std::fs::read(&p).map_err(|e| TrainError::io(&p, e))
+    };
+    let vlm_config = match &cfg.model.vlm_preset {
+        Some(preset) => models::presets::qwen3_vl_json(preset)?.into_bytes(),
+        None => read("config.json")?,
+    };
+    // the processor exactly as training used it
+    let carried: Vec<(&str, Vec<u8>)> = vec![
+        (crate::inference::VLM_CONFIG, vlm_config),
+        (crate::inference::TOKENIZER, read("tokenizer.json")?),
+        (crate::inference::PREPROCESSOR, preprocessor_json),
+    ];
     let mut metrics = MetricsLog::open(&out.join(METRICS_FILE))?;
 
     let loader = LoaderConfig {

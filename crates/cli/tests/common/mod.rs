@@ -64,3 +64,26 @@ pub fn serve(checkpoint: &Path) -> (Child, u16) {
     }
     (server, port)
 }
+
+/// Trains `configs/sim_tiny.toml` for 2 steps on freshly recorded `goal` demonstrations (scratch
+/// dirs `<name>-demos`, `<name>-run`) and returns the run directory: a real trained checkpoint
+/// for tests that serve or evaluate one.
+pub fn train_tiny_checkpoint(name: &str) -> PathBuf {
+    let demos = tmp(&format!("{name}-demos"));
+    let out = tmp(&format!("{name}-run"));
+    record_goal_demos(&demos);
+    let trained = dualcot()
+        .args(["train", "--config", "configs/sim_tiny.toml", "--quiet"])
+        .args(["--set", &format!("data.dataset={}", demos.display())])
+        .args(["--set", &format!("output.dir={}", out.display())])
+        .args(["--set", "optim.steps=2", "--set", "optim.batch_size=2"])
+        .args(["--set", "model.aux_pretrain_steps=2"])
+        .output()
+        .expect("run dualcot train");
+    assert!(
+        trained.status.success(),
+        "dualcot train failed: {}",
+        String::from_utf8_lossy(&trained.stderr)
+    );
+    out
+}
