@@ -63,7 +63,7 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
         Some(d) => d.clone(),
         None => {
             let d = scratch.join("demos");
-            crate::sim_record::record(&d, "goal", 1, 64, 0.05, 0, false)
+            crate::sim_record::run(&crate::sim_record::RecordArgs::new(&d, "goal", 1, 64))
                 .context("recording the benchmark's dataset")?;
             d
         }

@@ -174,20 +174,32 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             "recording {} expert demonstrations per task at {}×{} px",
             args.episodes_per_task, args.resolution, args.resolution
         ));
-        crate::sim_record::record(
-            &demos,
-            "all",
-            args.episodes_per_task,
-            args.resolution,
-            0.05,
-            args.seed,
-            false,
-        )?;
+        crate::sim_record::run(&crate::sim_record::RecordArgs {
+            seed: args.seed,
+            ..crate::sim_record::RecordArgs::new(
+                &demos,
+                "all",
+                args.episodes_per_task,
+                args.resolution,
+            )
+        })?;
     }
 
+    // Episode e of the evaluation starts from initial state (seed + e) mod 50; the
+    // demonstrations used 0..episodes_per_task, so evaluate on the states after them.
+    let eval_seed = args.seed + args.episodes_per_task as u64;
+    if args.episodes_per_task + args.eval_episodes > sim::INIT_STATES {
+        println!(
+            "      note: {} demonstrations + {} evaluation episodes per task exceed the {} initial \
+             states; some evaluation episodes start where a demonstration did",
+            args.episodes_per_task,
+            args.eval_episodes,
+            sim::INIT_STATES
+        );
+    }
     let eval = sim::EvalConfig {
         episodes_per_task: args.eval_episodes,
-        seed: args.seed,
+        seed: eval_seed,
         replan: args.replan,
         renderer: sim::Renderer {
             width: args.resolution,
@@ -235,7 +247,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             ));
             let mut trained = CheckpointPolicy::load(&cfg.output.dir)?;
             // seeded after loading, as `sim eval --policy` does, so the numbers reproduce
-            tch::manual_seed(args.seed as i64);
+            tch::manual_seed(eval.seed as i64);
             let report = sim::evaluate(&mut trained, &eval)?;
             sim::write_report(&report, &args.out.join(format!("report-{name}")))?;
             results.push((mode, Rates::of(&report)));
@@ -256,8 +268,14 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                     let Some(mode) = queue.lock().map(|mut q| q.pop()).ok().flatten() else {
                         return;
                     };
-                    let r =
-                        variant_in_children(&exe, &config_path, &train_overrides(mode), mode, args);
+                    let r = variant_in_children(
+                        &exe,
+                        &config_path,
+                        &train_overrides(mode),
+                        mode,
+                        args,
+                        eval.seed,
+                    );
                     if let Ok(mut d) = done.lock() {
                         d.push((mode, r));
                     }
@@ -276,13 +294,17 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         .then(|| train::checkpoint::resolve(&args.out.join("train-both")))
         .transpose()?;
     next("evaluating the scripted expert and a random policy".into());
-    let expert = sim::evaluate(sim::make_policy("expert", args.seed)?.as_mut(), &eval)?;
-    let random = sim::evaluate(sim::make_policy("random", args.seed)?.as_mut(), &eval)?;
+    let expert = sim::evaluate(sim::make_policy("expert", eval.seed)?.as_mut(), &eval)?;
+    let random = sim::evaluate(sim::make_policy("random", eval.seed)?.as_mut(), &eval)?;
     let wall = start.elapsed().as_secs_f64();
 
     println!(
-        "\nSuccess rate (%) on the embedded benchmark, {} episodes per task, seed {}:\n",
-        args.eval_episodes, args.seed
+        "\nSuccess rate (%) on the embedded benchmark, {} episodes per task from initial states \
+         {}.. (mod {}), seed {}:\n",
+        args.eval_episodes,
+        eval.seed % sim::INIT_STATES as u64,
+        sim::INIT_STATES,
+        args.seed
     );
     let (expert, random) = (Rates::of(&expert), Rates::of(&random));
     print!("{}", table(&results, &expert, &random));
@@ -340,6 +362,7 @@ fn variant_in_children(
     overrides: &[String],
     mode: CotMode,
     args: &DemoArgs,
+    eval_seed: u64,
 ) -> Result<Rates> {
     let name = mode_name(mode);
     let run = |what: &str, cmd: &mut std::process::Command| -> Result<String> {
@@ -374,7 +397,7 @@ fn variant_in_children(
     eval.args(["sim", "eval", "--json", "--policy"])
         .arg(args.out.join(format!("train-{name}")))
         .args(["--episodes", &args.eval_episodes.to_string()])
-        .args(["--seed", &args.seed.to_string()])
+        .args(["--seed", &eval_seed.to_string()])
         .args(["--replan", &args.replan.to_string()])
         .args(["--res", &args.resolution.to_string()])
         .arg("--out")

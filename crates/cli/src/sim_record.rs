@@ -19,22 +19,48 @@ use std::path::PathBuf;
 pub struct RecordArgs {
     /// spatial, object, goal, long, a comma list, or all.
     #[arg(long, default_value = "all")]
-    suite: String,
+    pub suite: String,
     #[arg(long, default_value_t = 5)]
-    episodes_per_task: usize,
+    pub episodes_per_task: usize,
     #[arg(long)]
-    out: PathBuf,
+    pub out: PathBuf,
     /// Image side in pixels.
     #[arg(long, default_value_t = 64)]
-    resolution: u32,
-    /// Std of the expert's action noise, for diverse demonstrations.
+    pub resolution: u32,
+    /// Std of the noise added to the executed translation actions, for diverse
+    /// demonstrations; the recorded action is the expert's clean one (DART).
     #[arg(long, default_value_t = 0.05)]
-    noise: f32,
+    pub noise: f32,
+    /// Per-step probability that the executed gripper command is inverted for 3 steps (a
+    /// missed grasp or a drop the expert then recovers from); labels stay the expert's.
+    #[arg(long, default_value_t = 0.02)]
+    pub gripper_glitch: f32,
     #[arg(long, default_value_t = 0)]
-    seed: u64,
+    pub seed: u64,
     /// Store RGB cameras as AV1 video instead of PNG.
     #[arg(long)]
-    video: bool,
+    pub video: bool,
+}
+
+impl RecordArgs {
+    /// The command's defaults for `episodes_per_task` demonstrations of `suite` into `out`.
+    pub fn new(
+        out: &std::path::Path,
+        suite: &str,
+        episodes_per_task: usize,
+        resolution: u32,
+    ) -> Self {
+        Self {
+            suite: suite.to_owned(),
+            episodes_per_task,
+            out: out.to_owned(),
+            resolution,
+            noise: 0.05,
+            gripper_glitch: 0.02,
+            seed: 0,
+            video: false,
+        }
+    }
 }
 
 pub const AGENT: &str = "observation.images.image";
@@ -42,37 +68,8 @@ pub const WRIST: &str = "observation.images.wrist_image";
 pub const AGENT_DEPTH: &str = "observation.images.depth";
 pub const WRIST_DEPTH: &str = "observation.images.wrist_depth";
 
+/// Records expert episodes of `args.suite` (a name, a comma list or `all`) into a dataset.
 pub fn run(args: &RecordArgs) -> Result<()> {
-    record(
-        &args.out,
-        &args.suite,
-        args.episodes_per_task,
-        args.resolution,
-        args.noise,
-        args.seed,
-        args.video,
-    )
-}
-
-/// Records expert episodes of `suite` (a name, a comma list or `all`) into a dataset at `out`.
-pub fn record(
-    out: &std::path::Path,
-    suite: &str,
-    episodes_per_task: usize,
-    resolution: u32,
-    noise: f32,
-    seed: u64,
-    video: bool,
-) -> Result<()> {
-    let args = RecordArgs {
-        suite: suite.to_owned(),
-        episodes_per_task,
-        out: out.to_owned(),
-        resolution,
-        noise,
-        seed,
-        video,
-    };
     let suites = Suite::parse_list(&args.suite)?;
     let res = args.resolution as i64;
     let camera = |dtype: &str, info: Option<serde_json::Value>| Feature {
@@ -122,6 +119,7 @@ pub fn record(
             height: args.resolution,
         },
         noise: args.noise,
+        gripper_glitch: args.gripper_glitch,
         seed: args.seed,
         max_steps: None,
     };

@@ -3,6 +3,7 @@
 
 use crate::expert::Expert;
 use crate::render::{DepthImage, Renderer, RgbImage};
+use crate::rng::Rng;
 use crate::task::Suite;
 use crate::world::Action;
 use crate::SimError;
@@ -17,6 +18,8 @@ pub struct Frame {
     pub wrist_depth: DepthImage,
     /// 8-D proprio before the action.
     pub state: [f32; 8],
+    /// The clean expert's action for this state (the label); what was executed may differ by
+    /// the recording's perturbations.
     pub action: Action,
     /// `<think>State: ... Location: ... Action: ...</think>`
     pub cot: String,
@@ -36,8 +39,14 @@ pub struct Episode {
 #[derive(Clone, Copy, Debug)]
 pub struct RecordOptions {
     pub renderer: Renderer,
-    /// Std of the expert's translation-action noise (0 = clean); 0.1 gives diverse demos.
+    /// Std of Gaussian noise added to the executed translation actions (0 = clean); 0.1 gives
+    /// diverse demos. The recorded action stays the expert's clean one (DART, Laskey et al.
+    /// 2017): the data visits states off the expert's path, labelled with how to get back.
     pub noise: f32,
+    /// Per-step probability of a gripper glitch: the executed gripper command is inverted for
+    /// [`GLITCH_STEPS`] steps (an early close that misses, or a drop), while the labels stay the
+    /// expert's, so the data shows how to recover from both. 0 = none.
+    pub gripper_glitch: f32,
     pub seed: u64,
     /// Defaults to the suite's step budget.
     pub max_steps: Option<usize>,
@@ -48,11 +57,15 @@ impl Default for RecordOptions {
         Self {
             renderer: Renderer::default(),
             noise: 0.0,
+            gripper_glitch: 0.0,
             seed: 0,
             max_steps: None,
         }
     }
 }
+
+/// Length of one gripper glitch, in steps.
+pub const GLITCH_STEPS: usize = 3;
 
 /// Roll the expert out from initial state `init_index` of a task and record every frame.
 /// The episode ends at success (the frame whose action achieved it is the last) or at the
@@ -67,14 +80,29 @@ pub fn record_episode(
     let mut world = task.initial_state(init_index)?;
     let max_steps = opts.max_steps.unwrap_or(suite.max_steps());
     let seed = opts.seed ^ ((suite as u64) << 40) ^ ((task_index as u64) << 20) ^ init_index as u64;
-    let mut expert = Expert::new(task.clone(), opts.noise, seed);
+    let mut expert = Expert::new(task.clone(), 0.0, seed);
+    let mut rng = Rng::new(seed ^ 0xDA27_0000_0000_0001);
+    let mut glitch_left = 0;
     let mut frames = Vec::new();
     let mut success = task.success(&world);
     while !success && frames.len() < max_steps {
         let views = opts.renderer.render_views(&world);
         let state = world.proprio();
         let (action, cot) = expert.act(&world);
-        world.step(&action)?;
+        let mut executed = action;
+        if opts.noise > 0.0 {
+            for a in executed.iter_mut().take(3) {
+                *a = (*a + opts.noise * rng.normal()).clamp(-1.0, 1.0);
+            }
+        }
+        if glitch_left == 0 && opts.gripper_glitch > 0.0 && rng.f32() < opts.gripper_glitch {
+            glitch_left = GLITCH_STEPS;
+        }
+        if glitch_left > 0 {
+            glitch_left -= 1;
+            executed[6] = -action[6];
+        }
+        world.step(&executed)?;
         frames.push(Frame {
             agent_rgb: views.agent_rgb,
             wrist_rgb: views.wrist_rgb,

@@ -50,6 +50,8 @@ pub enum SimError {
         task: usize,
         init: usize,
     },
+    #[error("could not sample a base layout for {suite} task {task}")]
+    BaseLayout { suite: String, task: usize },
     #[error("unknown policy {0:?} (built in: expert, random, noop)")]
     UnknownPolicy(String),
     #[error("policy {policy} returned an empty action chunk at step {step}")]

@@ -9,6 +9,15 @@ use serde::{Deserialize, Serialize};
 /// Initial states per task.
 pub const INIT_STATES: usize = 50;
 
+/// Half-width (metres) of the square region each object's initial position is drawn from,
+/// around the task's base layout. LIBERO does the same: its BDDL files give every object a
+/// small init region (a few centimetres) on a fixed per-task layout, not the whole table.
+pub const INIT_JITTER: f32 = 0.015;
+
+/// Minimum gap between object footprints, and the spatial-reference margin of [`Layout`].
+const OBJECT_GAP: f32 = 0.03;
+const LAYOUT_MARGIN: f32 = 0.05;
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Suite {
@@ -141,7 +150,8 @@ impl Task {
         self.goals.iter().position(|g| !g.satisfied(w))
     }
 
-    /// The seeded initial state `init` (0..INIT_STATES).
+    /// The seeded initial state `init` (0..INIT_STATES): every object within
+    /// [`INIT_JITTER`] of its place in [`Self::base_layout`], the gripper near its home pose.
     pub fn initial_state(&self, init: usize) -> Result<World, SimError> {
         if init >= INIT_STATES {
             return Err(SimError::InitIndex {
@@ -149,10 +159,15 @@ impl Task {
                 count: INIT_STATES,
             });
         }
+        let base = self.base_layout()?;
         let mut rng = Rng::from_parts(&[self.suite as u64, self.index as u64, init as u64]);
         for _ in 0..5000 {
-            let mut objs = self.objects.clone();
-            if !place_all(&mut objs, &mut rng) || !self.layout_ok(&objs) {
+            let mut objs = base.clone();
+            for o in objs.iter_mut() {
+                o.pos[0] += rng.range(-INIT_JITTER, INIT_JITTER);
+                o.pos[1] += rng.range(-INIT_JITTER, INIT_JITTER);
+            }
+            if !separated(&objs, OBJECT_GAP) || !self.layout_ok(&objs, LAYOUT_MARGIN) {
                 continue;
             }
             let g = [
@@ -170,25 +185,55 @@ impl Task {
         })
     }
 
-    fn layout_ok(&self, o: &[Object]) -> bool {
-        const M: f32 = 0.05;
+    /// The task's fixed object layout that initial states jitter. The goal suite shares one
+    /// layout across its tasks (as LIBERO-Goal shares one scene), so only the instruction
+    /// tells its tasks apart; every other task has its own.
+    pub fn base_layout(&self) -> Result<Vec<Object>, SimError> {
+        let key = match self.suite {
+            Suite::Goal => 0,
+            _ => self.index as u64 + 1,
+        };
+        let mut rng = Rng::from_parts(&[self.suite as u64, key, 0xBA5E]);
+        // Gaps wide enough that no jitter can close them, and spatial references with room
+        // for most jitters (initial_state retries the rest).
+        for _ in 0..20_000 {
+            let mut objs = self.objects.clone();
+            if place_all(&mut objs, &mut rng, OBJECT_GAP + 2.0 * INIT_JITTER)
+                && self.layout_ok(&objs, LAYOUT_MARGIN + INIT_JITTER)
+            {
+                return Ok(objs);
+            }
+        }
+        Err(SimError::BaseLayout {
+            suite: self.suite.name().to_string(),
+            task: self.index,
+        })
+    }
+
+    fn layout_ok(&self, o: &[Object], m: f32) -> bool {
         let (t, d) = (o[0].pos, o[1].pos);
         match self.layout {
             Layout::Free => true,
-            Layout::LeftOf(r) => t[0] < o[r].pos[0] - M && d[0] > o[r].pos[0] + M,
-            Layout::RightOf(r) => t[0] > o[r].pos[0] + M && d[0] < o[r].pos[0] - M,
-            Layout::InFrontOf(r) => t[1] < o[r].pos[1] - M && d[1] > o[r].pos[1] + M,
-            Layout::Behind(r) => t[1] > o[r].pos[1] + M && d[1] < o[r].pos[1] - M,
+            Layout::LeftOf(r) => t[0] < o[r].pos[0] - m && d[0] > o[r].pos[0] + m,
+            Layout::RightOf(r) => t[0] > o[r].pos[0] + m && d[0] < o[r].pos[0] - m,
+            Layout::InFrontOf(r) => t[1] < o[r].pos[1] - m && d[1] > o[r].pos[1] + m,
+            Layout::Behind(r) => t[1] > o[r].pos[1] + m && d[1] < o[r].pos[1] - m,
             Layout::NearestTo(r) => {
+                let extra = m - LAYOUT_MARGIN;
                 let dist = |p: [f32; 3]| (p[0] - o[r].pos[0]).hypot(p[1] - o[r].pos[1]);
-                dist(t) < 0.2 && dist(t) + 0.1 < dist(d)
+                dist(t) < 0.2 - extra && dist(t) + 0.1 + extra < dist(d)
             }
         }
     }
 }
 
-/// Non-overlapping positions on the table; fixtures (plates, boxes) first.
-fn place_all(objs: &mut [Object], rng: &mut Rng) -> bool {
+/// No two footprints closer than `gap`.
+fn separated(objs: &[Object], gap: f32) -> bool {
+    (0..objs.len()).all(|i| (0..i).all(|j| !World::footprints_overlap(&objs[i], &objs[j], gap)))
+}
+
+/// Positions on the table at least `gap` apart; fixtures (plates, boxes) first.
+fn place_all(objs: &mut [Object], rng: &mut Rng, gap: f32) -> bool {
     for i in 0..objs.len() {
         let mut ok = false;
         for _ in 0..200 {
@@ -196,7 +241,7 @@ fn place_all(objs: &mut [Object], rng: &mut Rng) -> bool {
             let x = rng.range(-0.28 + h, 0.28 - h);
             let y = rng.range(-0.12 + h, 0.26 - h);
             objs[i].pos = [x, y, 0.0];
-            if !(0..i).any(|j| World::footprints_overlap(&objs[i], &objs[j], 0.03)) {
+            if !(0..i).any(|j| World::footprints_overlap(&objs[i], &objs[j], gap)) {
                 ok = true;
                 break;
             }

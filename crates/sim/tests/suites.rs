@@ -302,3 +302,69 @@ fn bench_reports_steps_per_second() {
     assert!(r.median_steps_per_s > 0.0 && r.runs.iter().all(|v| v.is_finite()));
     assert!(r.runs.windows(2).all(|w| w[0] <= w[1]));
 }
+
+#[test]
+fn initial_states_jitter_a_fixed_per_task_layout() {
+    for s in Suite::ALL {
+        for t in s.tasks() {
+            let base = t.base_layout().unwrap();
+            for i in 0..INIT_STATES {
+                let w = t.initial_state(i).unwrap();
+                for (o, b) in w.objects.iter().zip(&base) {
+                    for k in 0..2 {
+                        let d = (o.pos[k] - b.pos[k]).abs();
+                        assert!(
+                            d <= sim::task::INIT_JITTER + 1e-6,
+                            "{s} {} init {i}: {d}",
+                            t.index
+                        );
+                    }
+                }
+            }
+        }
+    }
+    // LIBERO-Goal style: one scene for the whole goal suite, so only the instruction differs.
+    let goal = Suite::Goal.tasks();
+    let first = goal[0].base_layout().unwrap();
+    assert!(goal.iter().all(|t| t.base_layout().unwrap() == first));
+    // Other suites: each task its own layout.
+    let spatial = Suite::Spatial.tasks();
+    assert_ne!(
+        spatial[0].base_layout().unwrap(),
+        spatial[1].base_layout().unwrap()
+    );
+}
+
+#[test]
+fn perturbed_recordings_keep_clean_labels_and_show_recoveries() {
+    let opts = RecordOptions {
+        noise: 0.1,
+        gripper_glitch: 0.05,
+        seed: 3,
+        ..RecordOptions::default()
+    };
+    let mut missed = 0;
+    for task in 0..3 {
+        let ep = record_episode(Suite::Object, task, 0, &opts).unwrap();
+        assert!(
+            ep.success,
+            "object task {task}: the expert recovers from the perturbations"
+        );
+        for f in &ep.frames {
+            // labels are the expert's: its gripper command is always exactly open or closed
+            assert!(f.action[6] == 1.0 || f.action[6] == -1.0, "{:?}", f.action);
+        }
+        missed += ep
+            .frames
+            .iter()
+            .filter(|f| f.cot.contains("grasp missed"))
+            .count();
+    }
+    assert!(
+        missed > 0,
+        "a glitch made the gripper close on nothing and the expert reopened it"
+    );
+    // clean recording: no misses at all
+    let clean = record_episode(Suite::Object, 0, 0, &RecordOptions::default()).unwrap();
+    assert!(clean.frames.iter().all(|f| !f.cot.contains("grasp missed")));
+}
