@@ -13,8 +13,9 @@ use std::process::Command;
 pub enum Which {
     /// One Qwen3-VL forward (vision tower + text model) on a 224x224 image + text tokens.
     Vlm(VlmArgs),
-    /// Policy inference latency: non-CoT, parallel CoT (both streams) and AR-CoT.
-    Policy(PolicyArgs),
+    /// Table 3: non-CoT, AR-CoT and parallel CoT inference, VLM / action head / total, with
+    /// PyTorch eager on the same shapes (`--reference`).
+    Latency(crate::bench_latency::Args),
     /// Video decode speed and loader throughput on a synthetic two-camera dataset.
     Loader(LoaderArgs),
     /// Policy server under N concurrent loopback clients, with and without batching.
@@ -38,23 +39,6 @@ pub struct LoaderArgs {
     /// Worker threads of the threaded run (the baseline decodes on one thread).
     #[arg(long, default_value_t = 2)]
     workers: usize,
-}
-
-#[derive(clap::Args)]
-pub struct PolicyArgs {
-    /// VLM shape: tiny, small, qwen3vl-2b, qwen3vl-4b (random weights).
-    #[arg(long, default_value = "tiny")]
-    preset: String,
-    /// DiT shape: tiny, dit-b, dit-l.
-    #[arg(long, default_value = "tiny")]
-    dit: String,
-    #[command(flatten)]
-    timing: TimingArgs,
-    /// Tokens the AR-CoT variant generates before acting.
-    #[arg(long, default_value_t = 64)]
-    cot_tokens: usize,
-    #[arg(long, default_value = "cpu")]
-    device: String,
 }
 
 /// How timings are taken.
@@ -95,7 +79,7 @@ pub struct VlmArgs {
 pub fn run(which: Which) -> Result<()> {
     match which {
         Which::Vlm(args) => vlm(&args),
-        Which::Policy(args) => policy_latency(&args),
+        Which::Latency(args) => crate::bench_latency::run(&args),
         Which::Loader(args) => loader_throughput(&args),
         Which::Serve(args) => crate::bench_serve::run(&args),
         Which::Da3(args) => crate::bench_da3::run(&args),
@@ -197,89 +181,6 @@ pub(crate) fn reference_json(
     let last = stdout.lines().last().unwrap_or("");
     serde_json::from_str(last)
         .with_context(|| format!("reading the reference's JSON line `{last}`"))
-}
-
-/// Times `predict` for `cot = none` and `cot = both`, and the AR-CoT variant, on one 224x224
-/// image + a 20-token instruction, with random weights.
-fn policy_latency(args: &PolicyArgs) -> Result<()> {
-    use policy::action_head::DitConfig;
-    use policy::sequence::PromptTokens;
-    use policy::{CotMode, DualCotPolicy, ImageInput, Observation, PolicyConfig};
-    let device = parse_device(&args.device)?;
-    tch::set_num_threads(args.timing.threads);
-    let cfg = presets::qwen3_vl(&args.preset)?;
-    let probe = synthetic_prompt(&cfg, [1, 14, 14], 0, device)?;
-    let ids: Vec<i64> = Vec::<i64>::try_from(probe.input_ids.flatten(0, -1))?;
-    // the synthetic prompt's skeleton: <|im_start|> user \n ... <|im_end|> \n <|im_start|> assistant \n
-    let tokens = PromptTokens {
-        user_prefix: ids[..3].to_vec(),
-        assistant_prefix: ids[ids.len() - 5..].to_vec(),
-        vision_start: cfg.vision_start_token_id,
-        vision_end: cfg.vision_end_token_id,
-        image_pad: cfg.image_token_id,
-        placeholder: ids[1],
-    };
-    let observation = || -> Result<Observation> {
-        Ok(Observation {
-            images: vec![ImageInput {
-                pixel_values: probe
-                    .pixel_values
-                    .as_ref()
-                    .ok_or_else(|| anyhow::anyhow!("synthetic prompt without pixels"))?
-                    .shallow_clone(),
-                grid: [1, 14, 14],
-            }],
-            instruction_ids: (0..20).map(|i| 100 + i).collect(),
-            state: Some(tch::Tensor::zeros([8], (tch::Kind::Float, device))),
-        })
-    };
-    let dit = DitConfig::preset(&args.dit)?;
-    let d = cfg.text_config.hidden_size;
-    let mut rows = Vec::new();
-    for (label, cot) in [("non-CoT", CotMode::None), ("parallel CoT", CotMode::Both)] {
-        tch::manual_seed(0);
-        let mut pc = PolicyConfig::libero(dit.clone(), (256, 64), d);
-        pc.cot = cot;
-        let policy = DualCotPolicy::new(&cfg, tokens.clone(), pc, device)?;
-        let obs = [observation()?];
-        let t = time_runs(device, args.timing.warmup, args.timing.runs, || {
-            policy.predict(&obs).map(|_| ())
-        })?;
-        rows.push((label, t));
-        if cot == CotMode::None {
-            let t = time_runs(
-                device,
-                args.timing.warmup.min(1),
-                args.timing.runs.min(5),
-                || policy.predict_ar_cot(&obs[0], args.cot_tokens).map(|_| ()),
-            )?;
-            rows.push(("AR-CoT", t));
-        }
-    }
-    println!(
-        "policy latency, VLM {} + DiT {}, {device:?}, {} threads, random weights, AR-CoT {} tokens",
-        args.preset, args.dit, args.timing.threads, args.cot_tokens
-    );
-    println!("| variant | median ms | p10 | p90 | runs |");
-    println!("|---|---|---|---|---|");
-    for (label, t) in &rows {
-        println!(
-            "| {label} | {:.2} | {:.2} | {:.2} | {} |",
-            t.median_ms, t.p10_ms, t.p90_ms, t.runs
-        );
-    }
-    let median = |name: &str| {
-        rows.iter()
-            .find(|r| r.0 == name)
-            .map(|r| r.1.median_ms)
-            .unwrap_or(f64::NAN)
-    };
-    println!(
-        "parallel CoT / non-CoT = {:.3}x, AR-CoT / parallel CoT = {:.1}x",
-        median("parallel CoT") / median("non-CoT"),
-        median("AR-CoT") / median("parallel CoT")
-    );
-    Ok(())
 }
 
 /// Decoded frames per second of one video file, and samples per second of the loader with one

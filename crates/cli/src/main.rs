@@ -3,6 +3,7 @@
 
 mod bench;
 mod bench_da3;
+mod bench_latency;
 mod bench_serve;
 mod bench_train;
 mod data_cmd;

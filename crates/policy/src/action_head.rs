@@ -175,10 +175,84 @@ fn plain_norm(x: &Tensor, width: i64, eps: f64) -> Result<Tensor> {
     Ok(x.f_layer_norm([width], None::<&Tensor>, None::<&Tensor>, eps, false)?)
 }
 
-/// `x·(1 + scale) + shift` with per-sample `scale, shift: [B, w]` broadcast over the tokens.
-fn modulate(x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
-    Ok(x.f_mul(&scale.f_unsqueeze(1)?.f_add_scalar(1.0)?)?
-        .f_add(&shift.f_unsqueeze(1)?)?)
+/// One AdaLN modulation `x·(1 + scale) + shift`, kept as `(1 + scale, shift)` shaped
+/// `[B, 1, w]` to broadcast over the tokens.
+#[derive(Debug)]
+struct Modulation {
+    one_plus_scale: Tensor,
+    shift: Tensor,
+}
+
+impl Modulation {
+    /// From per-sample `scale, shift: [N, w]`.
+    fn new(scale: &Tensor, shift: &Tensor) -> Result<Self> {
+        Ok(Self {
+            one_plus_scale: scale.f_unsqueeze(1)?.f_add_scalar(1.0)?,
+            shift: shift.f_unsqueeze(1)?,
+        })
+    }
+
+    fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(x.f_mul(&self.one_plus_scale)?.f_add(&self.shift)?)
+    }
+
+    /// Samples `start..start + len`.
+    fn rows(&self, start: i64, len: i64) -> Result<Self> {
+        Ok(Self {
+            one_plus_scale: self.one_plus_scale.f_narrow(0, start, len)?,
+            shift: self.shift.f_narrow(0, start, len)?,
+        })
+    }
+}
+
+/// Everything a forward takes from the time t alone: the action encoder's sinusoidal code τ(t)
+/// `[N, w]`, each block's AdaLN modulation and the output modulation. For sampling it is computed
+/// for all K Euler steps at once (one matmul per block instead of K) and sliced per step.
+#[derive(Debug)]
+struct TimeTerms {
+    tau: Tensor,
+    blocks: Vec<Modulation>,
+    out: Modulation,
+}
+
+impl TimeTerms {
+    fn rows(&self, start: i64, len: i64) -> Result<Self> {
+        Ok(Self {
+            tau: self.tau.f_narrow(0, start, len)?,
+            blocks: self
+                .blocks
+                .iter()
+                .map(|m| m.rows(start, len))
+                .collect::<Result<_>>()?,
+            out: self.out.rows(start, len)?,
+        })
+    }
+}
+
+/// What a forward takes from neither t nor the noisy actions: the `[state token, future
+/// tokens]` prefix `[B, P, w]` (`None` when both are absent) and the position embedding of the
+/// action tokens `[1, H, w]`.
+#[derive(Debug)]
+struct ChunkTerms {
+    prefix: Option<Tensor>,
+    position: Tensor,
+}
+
+/// The loop-invariant part of K Euler steps of one chunk, from [`ActionHead::euler_plan`]: the
+/// inputs are validated once and only the action tokens are computed per step.
+#[derive(Debug)]
+pub struct EulerPlan {
+    time: TimeTerms,
+    chunk: ChunkTerms,
+    batch: i64,
+    horizon: i64,
+    steps: i64,
+}
+
+impl EulerPlan {
+    pub fn steps(&self) -> i64 {
+        self.steps
+    }
 }
 
 fn shape_of(t: &Tensor) -> String {
@@ -273,9 +347,14 @@ impl Block {
         })
     }
 
-    fn forward(&self, x: &Tensor, temb_act: &Tensor, keys: &Keys) -> Result<Tensor> {
+    /// AdaLN's `(scale, shift)` of `SiLU(temb)` `[N, w]`.
+    fn modulation(&self, temb_act: &Tensor) -> Result<Modulation> {
         let emb = self.norm1.forward(temb_act)?.f_chunk(2, 1)?;
-        let h = modulate(&plain_norm(x, self.width, ADA_NORM_EPS)?, &emb[0], &emb[1])?;
+        Modulation::new(&emb[0], &emb[1])
+    }
+
+    fn forward(&self, x: &Tensor, ada: &Modulation, keys: &Keys) -> Result<Tensor> {
+        let h = ada.apply(&plain_norm(x, self.width, ADA_NORM_EPS)?)?;
         let attn = match (self.cross, keys) {
             (None, _) => {
                 let (k, v) = self.attn1.keys_values(&h)?;
@@ -558,12 +637,17 @@ impl ActionHead {
         t: &Tensor,
         state: Option<&Tensor>,
     ) -> Result<Tensor> {
+        self.check_context(ctx)?;
+        self.forward(ctx.batch, noisy, t, state, Keys::Cached(ctx))
+    }
+
+    fn check_context(&self, ctx: &DitContext) -> Result<()> {
         if ctx.kv.len() != self.blocks.iter().filter(|b| b.cross.is_some()).count() {
             return Err(PolicyError::input(
                 "DiT context was built by a head with a different number of cross blocks",
             ));
         }
-        self.forward(ctx.batch, noisy, t, state, Keys::Cached(ctx))
+        Ok(())
     }
 
     /// Same as [`Self::velocity`], recomputing the keys/values from H_vlm inside every cross
@@ -668,11 +752,16 @@ impl ActionHead {
         keys: Keys,
     ) -> Result<Tensor> {
         let (noisy, t, state) = self.check_inputs(batch, noisy, t, state)?;
+        let time = self.time_terms(&t)?;
+        let chunk = self.chunk_terms(batch, noisy.size()[1], state.as_ref())?;
+        self.forward_terms(&noisy, &time, &chunk, &keys)
+    }
+
+    /// The time-only terms for times `t: [N]` in [0, 1] (f32).
+    fn time_terms(&self, t: &Tensor) -> Result<TimeTerms> {
         let w = self.cfg.width();
-        let horizon = noisy.size()[1];
         // GR00T embeds the bucket index floor(t·1000), not t itself.
         let bucket = t.f_mul_scalar(TIME_BUCKETS)?.f_floor()?;
-
         let temb = self.time_linear_2.forward(
             &self
                 .time_linear_1
@@ -681,45 +770,77 @@ impl ActionHead {
         )?;
         // Every consumer of temb (AdaLN, output modulation) takes SiLU(temb).
         let temb_act = temb.f_silu()?;
+        let blocks = self
+            .blocks
+            .iter()
+            .map(|b| b.modulation(&temb_act))
+            .collect::<Result<_>>()?;
+        // the output layer's projection gives (shift, scale): the reverse of AdaLN's order
+        let out = self.proj_out_1.forward(&temb_act)?.f_chunk(2, 1)?;
+        Ok(TimeTerms {
+            tau: sinusoidal(&bucket, w)?.f_to_kind(self.kind())?,
+            blocks,
+            out: Modulation::new(&out[1], &out[0])?,
+        })
+    }
 
-        let tau = sinusoidal(&bucket, w)?
-            .f_to_kind(self.kind())?
+    /// The state/future prefix and the position embedding for `batch` chunks of `horizon`.
+    fn chunk_terms(&self, batch: i64, horizon: i64, state: Option<&Tensor>) -> Result<ChunkTerms> {
+        let w = self.cfg.width();
+        let mut prefix = Vec::with_capacity(2);
+        if let (Some((l1, l2)), Some(s)) = (&self.state_encoder, state) {
+            prefix.push(l2.forward(&l1.forward(s)?.f_relu()?)?.f_unsqueeze(1)?);
+        }
+        if let Some(f) = &self.future_tokens {
+            prefix.push(
+                f.f_unsqueeze(0)?
+                    .f_expand([batch, self.cfg.future_tokens, w], false)?,
+            );
+        }
+        let prefix = match prefix.len() {
+            0 => None,
+            1 => prefix.pop(),
+            _ => Some(Tensor::f_cat(&prefix, 1)?),
+        };
+        Ok(ChunkTerms {
+            prefix,
+            position: self
+                .position_embedding
+                .f_narrow(0, 0, horizon)?
+                .f_unsqueeze(0)?,
+        })
+    }
+
+    /// The DiT on validated noisy actions `[B, H, A]` (head kind) with precomputed terms.
+    fn forward_terms(
+        &self,
+        noisy: &Tensor,
+        time: &TimeTerms,
+        chunk: &ChunkTerms,
+        keys: &Keys,
+    ) -> Result<Tensor> {
+        let w = self.cfg.width();
+        let (batch, horizon) = (noisy.size()[0], noisy.size()[1]);
+        let tau = time
+            .tau
             .f_unsqueeze(1)?
             .f_expand([batch, horizon, w], false)?;
-        let a_emb = self.enc_layer1.forward(&noisy)?;
+        let a_emb = self.enc_layer1.forward(noisy)?;
         let actions = self.enc_layer3.forward(
             &self
                 .enc_layer2
                 .forward(&Tensor::f_cat(&[a_emb, tau], -1)?)?
                 .f_silu()?,
         )?;
-        let actions = actions.f_add(
-            &self
-                .position_embedding
-                .f_narrow(0, 0, horizon)?
-                .f_unsqueeze(0)?,
-        )?;
-
-        let mut tokens = Vec::with_capacity(3);
-        if let (Some((l1, l2)), Some(s)) = (&self.state_encoder, &state) {
-            tokens.push(l2.forward(&l1.forward(s)?.f_relu()?)?.f_unsqueeze(1)?);
+        let actions = actions.f_add(&chunk.position)?;
+        let mut x = match &chunk.prefix {
+            Some(p) => Tensor::f_cat(&[p, &actions], 1)?,
+            None => actions,
+        };
+        for (block, ada) in self.blocks.iter().zip(&time.blocks) {
+            x = block.forward(&x, ada, keys)?;
         }
-        if let Some(f) = &self.future_tokens {
-            tokens.push(
-                f.f_unsqueeze(0)?
-                    .f_expand([batch, self.cfg.future_tokens, w], false)?,
-            );
-        }
-        tokens.push(actions);
-        let mut x = Tensor::f_cat(&tokens, 1)?;
-
-        for block in &self.blocks {
-            x = block.forward(&x, &temb_act, &keys)?;
-        }
-
-        let out = self.proj_out_1.forward(&temb_act)?.f_chunk(2, 1)?;
-        let (shift, scale) = (&out[0], &out[1]);
-        let x = modulate(&plain_norm(&x, w, OUT_NORM_EPS)?, scale, shift)?;
+        let x = time.out.apply(&plain_norm(&x, w, OUT_NORM_EPS)?)?;
         let len = x.size()[1];
         // Only the action tokens are decoded; slicing first saves the decoder the rest.
         let x = self
@@ -728,5 +849,72 @@ impl ActionHead {
         Ok(self
             .dec_layer2
             .forward(&self.dec_layer1.forward(&x)?.f_relu()?)?)
+    }
+
+    /// Validates a sampling run of `steps` Euler steps of `batch = ctx.batch()` chunks of
+    /// `horizon` once, and computes what does not change from step to step: the time terms of
+    /// all steps `t_k = k/K` in one batch, the state/future prefix, the position embedding.
+    pub fn euler_plan(
+        &self,
+        ctx: &DitContext,
+        state: Option<&Tensor>,
+        horizon: i64,
+        steps: i64,
+    ) -> Result<EulerPlan> {
+        self.check_context(ctx)?;
+        if steps < 1 {
+            return Err(PolicyError::input(format!(
+                "Euler needs at least 1 step, got {steps}"
+            )));
+        }
+        let batch = ctx.batch;
+        let probe = Tensor::f_zeros(
+            [batch, horizon, self.action_dim],
+            (self.kind(), self.device()),
+        )?;
+        let zero = Tensor::f_zeros([batch], (Kind::Float, self.device()))?;
+        let (_, _, state) = self.check_inputs(batch, &probe, &zero, state)?;
+        // sample k·B + i is step k of chunk i, at the f32 time k/K (as `Tensor::full` stores it)
+        let times: Vec<f32> = (0..steps)
+            .flat_map(|k| std::iter::repeat_n((k as f64 / steps as f64) as f32, batch as usize))
+            .collect();
+        let t = Tensor::f_from_slice(&times)?.f_to_device(self.device())?;
+        Ok(EulerPlan {
+            time: self.time_terms(&t)?,
+            chunk: self.chunk_terms(batch, horizon, state.as_ref())?,
+            batch,
+            horizon,
+            steps,
+        })
+    }
+
+    /// The velocity at Euler step `step` (time `step/K`) of `plan` for noisy actions
+    /// `[B, H, A]`: [`Self::velocity`] without the per-call validation and time-only work.
+    pub fn planned_velocity(
+        &self,
+        ctx: &DitContext,
+        plan: &EulerPlan,
+        noisy: &Tensor,
+        step: i64,
+    ) -> Result<Tensor> {
+        if !(0..plan.steps).contains(&step) {
+            return Err(PolicyError::input(format!(
+                "Euler step {step} outside the plan's 0..{}",
+                plan.steps
+            )));
+        }
+        if noisy.size() != [plan.batch, plan.horizon, self.action_dim] || ctx.batch != plan.batch {
+            return Err(PolicyError::input(format!(
+                "noisy actions {:?} / context batch {} do not match the plan's [{}, {}, {}]",
+                noisy.size(),
+                ctx.batch,
+                plan.batch,
+                plan.horizon,
+                self.action_dim
+            )));
+        }
+        let time = plan.time.rows(step * plan.batch, plan.batch)?;
+        let noisy = noisy.f_to_kind(self.kind())?;
+        self.forward_terms(&noisy, &time, &plan.chunk, &Keys::Cached(ctx))
     }
 }

@@ -147,7 +147,9 @@ pub fn euler(
 
 /// Samples action chunks `[B, horizon, action_dim]` with `steps` Euler steps (GR00T uses 4),
 /// reusing `ctx`'s keys/values at every step. Noise: one f32 `randn([B, horizon, action_dim])`
-/// on the head's device. Runs without autograd.
+/// on the head's device. Runs without autograd. The inputs are validated once and the terms
+/// that depend on t only are computed for all steps in one batch ([`ActionHead::euler_plan`]);
+/// the result equals the per-step [`ActionHead::velocity`] loop up to float rounding.
 pub fn sample_actions(
     head: &ActionHead,
     ctx: &DitContext,
@@ -168,10 +170,13 @@ pub fn sample_actions(
     }
     let _guard = tch::no_grad_guard();
     let (batch, device) = (ctx.batch(), head.device());
+    let plan = head.euler_plan(ctx, state, horizon, steps)?;
     let a0 = Tensor::f_randn([batch, horizon, head.action_dim()], (Kind::Float, device))?
         .f_to_kind(head.kind())?;
-    euler(&a0, steps, |a, t| {
-        let t = Tensor::f_full([batch], t, (Kind::Float, device))?;
-        head.velocity(ctx, a, &t, state)
+    let mut step = 0;
+    euler(&a0, steps, |a, _t| {
+        let v = head.planned_velocity(ctx, &plan, a, step);
+        step += 1;
+        v
     })
 }

@@ -348,7 +348,20 @@ impl DualCotPolicy {
     pub fn predict(&self, obs: &[Observation]) -> Result<Tensor> {
         let _guard = tch::no_grad_guard();
         let enc = self.encode(obs)?;
-        let ctx = self.head.context(&enc.h_vlm, Some(&enc.mask))?;
+        self.act(&enc.h_vlm, Some(&enc.mask), obs)
+    }
+
+    /// The action-head stage of inference: the cross-attention K/V of `h_vlm` `[B, S, d]`
+    /// (mask `[B, S]`, nonzero = real token) once, then K Euler steps. [`Self::predict`] and
+    /// [`Self::predict_ar_cot`] end with it; `bench latency` times it on its own.
+    pub fn act(
+        &self,
+        h_vlm: &Tensor,
+        mask: Option<&Tensor>,
+        obs: &[Observation],
+    ) -> Result<Tensor> {
+        let _guard = tch::no_grad_guard();
+        let ctx = self.head.context(h_vlm, mask)?;
         self.sample(&ctx, obs)
     }
 
@@ -390,6 +403,14 @@ impl DualCotPolicy {
         obs: &Observation,
         cot_tokens: usize,
     ) -> Result<(Tensor, Vec<i64>)> {
+        let (hidden, ids) = self.generate_cot(obs, cot_tokens)?;
+        Ok((self.act(&hidden, None, std::slice::from_ref(obs))?, ids))
+    }
+
+    /// The VLM stage of the AR-CoT variant: greedy generation of `cot_tokens` tokens with a KV
+    /// cache over the plain prompt (no query tokens). Returns the final-layer hidden states of
+    /// prompt and generated tokens `[1, S + cot_tokens, d]` and the generated ids.
+    pub fn generate_cot(&self, obs: &Observation, cot_tokens: usize) -> Result<(Tensor, Vec<i64>)> {
         let _guard = tch::no_grad_guard();
         let plain = self.layout_of(obs, 0, 0);
         let sequence = collate(vec![plain], self.tokens.placeholder, self.device)?;
@@ -404,11 +425,7 @@ impl DualCotPolicy {
         let hidden = generation
             .hidden
             .ok_or_else(|| PolicyError::input("generation returned no hidden states"))?;
-        let ctx = self.head.context(&hidden, None)?;
-        Ok((
-            self.sample(&ctx, std::slice::from_ref(obs))?,
-            generation.ids,
-        ))
+        Ok((hidden, generation.ids))
     }
 
     /// Trainable variables by optimizer group, for parameter-group learning rates.

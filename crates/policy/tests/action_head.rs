@@ -235,6 +235,79 @@ fn sampler_with_cache_matches_uncached_sampler() {
     assert!(max_abs_diff(&cached, &other) > 1e-3);
 }
 
+/// The sampler's plan (time terms of all K steps in one batch, prefix and position embedding
+/// once per chunk) gives the velocity of the per-call path at every step, with and without
+/// state and future tokens, in f32 and bf16.
+#[test]
+fn planned_velocity_matches_velocity_at_every_step() {
+    let _rng = rng_lock();
+    tch::manual_seed(4);
+    let (s, d_vlm, h, a, k) = (6, 24, 5, 7, 4);
+    // one sample too: its time terms are one row per step, a different matmul path
+    for (cfg, sd, real, left) in [
+        (tiny(3), Some(5), vec![6, 4], vec![false, true]),
+        (
+            DitConfig {
+                future_tokens: 0,
+                ..tiny(2)
+            },
+            None,
+            vec![5],
+            vec![false],
+        ),
+    ] {
+        let b = real.len() as i64;
+        let (mut vs, head) = build(&cfg, d_vlm, a, sd);
+        let h_vlm = Tensor::randn([b, s, d_vlm], F32);
+        let mask = padding_mask(s, &real, &left);
+        let state = sd.map(|d| Tensor::randn([b, d], F32));
+        for kind in [Kind::Float, Kind::BFloat16] {
+            if kind == Kind::BFloat16 {
+                vs.bfloat16();
+            }
+            let ctx = head.context(&h_vlm, Some(&mask)).unwrap();
+            let plan = head.euler_plan(&ctx, state.as_ref(), h, k).unwrap();
+            assert_eq!(plan.steps(), k);
+            let mut worst: f64 = 0.0;
+            for step in 0..k {
+                let noisy = Tensor::randn([b, h, a], F32).to_kind(kind);
+                let t = Tensor::full([b], step as f64 / k as f64, F32);
+                let v = head.velocity(&ctx, &noisy, &t, state.as_ref()).unwrap();
+                let planned = head.planned_velocity(&ctx, &plan, &noisy, step).unwrap();
+                assert_eq!(planned.kind(), kind);
+                let scale = v
+                    .to_kind(Kind::Float)
+                    .abs()
+                    .max()
+                    .double_value(&[])
+                    .max(1.0);
+                let err = max_abs_diff(&planned.to_kind(Kind::Float), &v.to_kind(Kind::Float));
+                worst = worst.max(err / scale);
+            }
+            println!("planned vs per-call velocity (B = {b}, {kind:?}): max rel |Δ| {worst:.2e}");
+            let bound = if kind == Kind::Float { 1e-5 } else { 2e-2 };
+            assert!(
+                worst <= bound,
+                "planned velocity differs by {worst} ({kind:?})"
+            );
+            let noisy = Tensor::zeros([b, h, a], F32);
+            expect_err(head.planned_velocity(&ctx, &plan, &noisy, k), &["step"]);
+            let wrong = Tensor::zeros([b, h + 1, a], F32);
+            expect_err(head.planned_velocity(&ctx, &plan, &wrong, 0), &["plan"]);
+        }
+        // the plan validates once what the per-call path validates every step
+        let ctx = head.context(&h_vlm, None).unwrap();
+        expect_err(head.euler_plan(&ctx, state.as_ref(), h, 0), &["step"]);
+        expect_err(
+            head.euler_plan(&ctx, state.as_ref(), cfg.max_horizon + 1, k),
+            &["horizon"],
+        );
+        if sd.is_some() {
+            expect_err(head.euler_plan(&ctx, None, h, k), &["missing state"]);
+        }
+    }
+}
+
 #[test]
 fn context_mask_hides_padding() {
     let _rng = rng_lock();

@@ -488,6 +488,42 @@ fn inference_paths_run() {
     assert!(policy.predict(&obs).is_err());
 }
 
+/// The two inference stages `bench latency` times on their own compose to exactly what
+/// `predict` and `predict_ar_cot` return (same noise from the same seed).
+#[test]
+fn inference_stages_compose_to_predict() {
+    let _rng = rng_lock();
+    let b = two_samples();
+    for cot in [CotMode::None, CotMode::Both] {
+        let policy = build(cot, 2);
+        tch::manual_seed(11);
+        let whole = policy.predict(&b.obs).unwrap();
+        tch::manual_seed(11);
+        let enc = tch::no_grad(|| policy.encode(&b.obs).unwrap());
+        let staged = policy.act(&enc.h_vlm, Some(&enc.mask), &b.obs).unwrap();
+        assert!(whole.equal(&staged), "{cot:?}: staged chunk differs");
+        // another seed gives other noise, so the equality above is not vacuous
+        tch::manual_seed(12);
+        let other = policy.predict(&b.obs).unwrap();
+        assert!(!whole.equal(&other), "{cot:?}: the chunk ignores the noise");
+    }
+    let policy = build(CotMode::None, 2);
+    tch::manual_seed(13);
+    let (whole, ids) = policy.predict_ar_cot(&b.obs[1], 5).unwrap();
+    tch::manual_seed(13);
+    let (hidden, staged_ids) = policy.generate_cot(&b.obs[1], 5).unwrap();
+    let prompt = b.obs[1].instruction_ids.len() as i64;
+    assert!(
+        hidden.size()[1] > prompt + 5,
+        "prompt + generated hidden states"
+    );
+    let staged = policy
+        .act(&hidden, None, std::slice::from_ref(&b.obs[1]))
+        .unwrap();
+    assert_eq!(ids, staged_ids);
+    assert!(whole.equal(&staged), "AR-CoT: staged chunk differs");
+}
+
 #[test]
 fn depth_patch_teacher_tiles_the_depth_map() {
     use policy::visual_cot::DepthPatchTeacher;

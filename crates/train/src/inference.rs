@@ -138,7 +138,9 @@ impl LoadedPolicy {
             .collect()
     }
 
-    fn observation(&self, input: &ActInput<'_>) -> Result<Observation> {
+    /// The policy's input for one raw observation: images through the checkpoint's processor,
+    /// the instruction through its tokenizer, the state normalised.
+    pub fn observation(&self, input: &ActInput<'_>) -> Result<Observation> {
         let images = input
             .images
             .iter()

@@ -1,0 +1,90 @@
+//! The PyTorch-eager side of `bench latency`: `python/bench_latency.py` builds transformers'
+//! Qwen3-VL from the same `config.json` and a plain torch DiT of the same shape (random init),
+//! and times the three variants on the same token sequences. The spec travels as a JSON file;
+//! the parameter counts coming back prove the shapes match.
+
+use super::setup::{parameters, Setup};
+use super::timing::Variant;
+use super::Args;
+use anyhow::{bail, Context, Result};
+use policy::sequence::layout;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn script() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python/bench_latency.py")
+}
+
+/// The shapes and sequences of this run, as the reference reads them.
+fn spec(args: &Args, setup: &Setup, variants: &[Variant]) -> Result<serde_json::Value> {
+    let policy = &setup.parallel;
+    let obs = &setup.obs[0];
+    let counts: Vec<i64> = obs
+        .images
+        .iter()
+        .map(|i| policy.vlm.visual.merged_tokens(i.grid))
+        .collect();
+    let (m, n) = policy.config.query_counts();
+    let plain = layout(&policy.tokens, &counts, &obs.instruction_ids, 0, 0);
+    let with_queries = layout(&policy.tokens, &counts, &obs.instruction_ids, m, n);
+    let range = |r: &std::ops::Range<usize>| [r.start, r.end];
+    let cot_tokens = variants
+        .iter()
+        .find_map(|v| v.ar_tokens)
+        .unwrap_or(args.cot_tokens);
+    let vlm_config: serde_json::Value =
+        serde_json::from_str(&setup.vlm_json).context("reading the VLM config JSON")?;
+    let pc = &policy.config;
+    Ok(serde_json::json!({
+        "vlm_config": vlm_config,
+        "dit": pc.dit,
+        "action_dim": pc.action_dim,
+        "state_dim": pc.state_dim,
+        "horizon": pc.horizon,
+        "euler_steps": pc.euler_steps,
+        "image_grids": obs.images.iter().map(|i| i.grid).collect::<Vec<_>>(),
+        "sequences": {
+            "non_cot": {"ids": plain.ids},
+            "ar_cot": {"ids": plain.ids, "cot_tokens": cot_tokens},
+            "parallel_cot": {
+                "ids": with_queries.ids,
+                "q_vis": range(&with_queries.q_vis),
+                "q_lin": range(&with_queries.q_lin),
+            },
+        },
+        "runs": args.runs,
+        "warmup": args.warmup,
+        "threads": args.threads,
+        "device": args.device,
+        "dtype": args.dtype,
+    }))
+}
+
+/// Runs the reference and returns its JSON line, after checking it built the same shapes.
+pub fn run(
+    python: &Path,
+    args: &Args,
+    setup: &Setup,
+    variants: &[Variant],
+) -> Result<serde_json::Value> {
+    let spec = spec(args, setup, variants)?;
+    let file =
+        std::env::temp_dir().join(format!("dualcot-bench-latency-{}.json", std::process::id()));
+    std::fs::write(&file, serde_json::to_string(&spec)?)
+        .with_context(|| format!("writing {}", file.display()))?;
+    let mut cmd = Command::new(python);
+    cmd.arg(script()).arg("--spec").arg(&file);
+    let result = crate::bench::reference_json(python, &mut cmd);
+    let _ = std::fs::remove_file(&file);
+    let result = result?;
+    for (part, prefix) in [("vlm", "vlm."), ("head", "action_head.")] {
+        let ours = parameters(&setup.parallel, prefix);
+        let theirs = result["params"][part].as_i64().unwrap_or(-1);
+        if ours != theirs {
+            bail!(
+                "the reference's {part} has {theirs} parameters, ours {ours}: not the same shape"
+            );
+        }
+    }
+    Ok(result)
+}

@@ -1,0 +1,176 @@
+//! Timing the two stages of each variant. A run reads the clock, runs the VLM stage,
+//! synchronises the device, reads the clock, runs the action head, synchronises, reads the clock:
+//! on CUDA the times cover the kernels, not their launch. Variants are interleaved run by run so
+//! a shared machine's load drift falls on all of them alike.
+
+use anyhow::Result;
+use models::bench::Timings;
+use policy::{DualCotPolicy, Observation};
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+/// One row of Table 3: which policy runs and how its VLM stage runs.
+pub struct Variant<'a> {
+    /// JSON key: `non_cot`, `ar_cot`, `parallel_cot`.
+    pub key: &'static str,
+    pub label: String,
+    pub policy: &'a DualCotPolicy,
+    /// AR-CoT: tokens generated before the head.
+    pub ar_tokens: Option<usize>,
+}
+
+/// What the VLM stage hands the head: final-layer hidden states and their mask.
+pub struct Features {
+    pub hidden: Tensor,
+    pub mask: Option<Tensor>,
+}
+
+impl<'a> Variant<'a> {
+    pub fn new(
+        key: &'static str,
+        label: String,
+        policy: &'a DualCotPolicy,
+        ar_tokens: Option<usize>,
+    ) -> Self {
+        Self {
+            key,
+            label,
+            policy,
+            ar_tokens,
+        }
+    }
+
+    /// The VLM stage: one forward over the sequence (with this policy's queries), or for
+    /// AR-CoT the generation of L tokens with a KV cache.
+    pub fn vlm(&self, obs: &[Observation]) -> Result<Features> {
+        Ok(match self.ar_tokens {
+            Some(tokens) => {
+                let (hidden, _ids) = self.policy.generate_cot(&obs[0], tokens)?;
+                Features { hidden, mask: None }
+            }
+            None => {
+                let enc = self.policy.encode(obs)?;
+                Features {
+                    hidden: enc.h_vlm,
+                    mask: Some(enc.mask),
+                }
+            }
+        })
+    }
+
+    /// The action head: K/V of the VLM features once, then K Euler steps.
+    pub fn head(&self, features: &Features, obs: &[Observation]) -> Result<Tensor> {
+        let obs = match self.ar_tokens {
+            Some(_) => &obs[..1],
+            None => obs,
+        };
+        Ok(self
+            .policy
+            .act(&features.hidden, features.mask.as_ref(), obs)?)
+    }
+
+    /// The policy's own entry point for this variant (`predict` / `predict_ar_cot`).
+    pub fn predict(&self, obs: &[Observation]) -> Result<Tensor> {
+        Ok(match self.ar_tokens {
+            Some(tokens) => self.policy.predict_ar_cot(&obs[0], tokens)?.0,
+            None => self.policy.predict(obs)?,
+        })
+    }
+
+    /// Sequence length the head cross-attends to, for the report.
+    pub fn context_len(&self, obs: &[Observation]) -> Result<i64> {
+        Ok(self.vlm(obs)?.hidden.size()[1])
+    }
+}
+
+/// Per-run samples of one variant, in ms.
+#[derive(Default)]
+pub struct Samples {
+    pub vlm: Vec<f64>,
+    pub head: Vec<f64>,
+    pub total: Vec<f64>,
+}
+
+pub struct Measured {
+    pub vlm: Timings,
+    pub head: Timings,
+    pub total: Timings,
+    /// max |staged − predict| of the chunk for one seed: 0 when the benchmark times the
+    /// policy's real inference.
+    pub max_abs_diff_vs_predict: f64,
+    pub context_len: i64,
+}
+
+fn sync(device: Device) {
+    if let Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
+/// One timed run: (VLM ms, head ms, total ms).
+fn run_once(v: &Variant, obs: &[Observation], device: Device) -> Result<(f64, f64, f64)> {
+    sync(device);
+    let start = Instant::now();
+    let features = v.vlm(obs)?;
+    sync(device);
+    let mid = Instant::now();
+    let chunk = v.head(&features, obs)?;
+    sync(device);
+    let end = Instant::now();
+    drop((chunk, features));
+    let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
+    Ok((ms(start, mid), ms(mid, end), ms(start, end)))
+}
+
+/// Warm-up, then `runs` interleaved timed runs of every variant, then the check that the timed
+/// stages give the chunk `predict` gives.
+pub fn measure(
+    variants: &[Variant],
+    obs: &[Observation],
+    device: Device,
+    warmup: usize,
+    runs: usize,
+) -> Result<Vec<Measured>> {
+    for _ in 0..warmup {
+        for v in variants {
+            run_once(v, obs, device)?;
+        }
+    }
+    let mut samples: Vec<Samples> = variants.iter().map(|_| Samples::default()).collect();
+    for _ in 0..runs {
+        for (v, s) in variants.iter().zip(&mut samples) {
+            let (vlm, head, total) = run_once(v, obs, device)?;
+            s.vlm.push(vlm);
+            s.head.push(head);
+            s.total.push(total);
+        }
+    }
+    variants
+        .iter()
+        .zip(samples)
+        .map(|(v, s)| {
+            Ok(Measured {
+                vlm: Timings::from_samples(s.vlm),
+                head: Timings::from_samples(s.head),
+                total: Timings::from_samples(s.total),
+                max_abs_diff_vs_predict: staged_vs_predict(v, obs)?,
+                context_len: v.context_len(obs)?,
+            })
+        })
+        .collect()
+}
+
+/// The chunk of the timed stages and of the policy's `predict` from the same seed, max |Δ|.
+pub fn staged_vs_predict(v: &Variant, obs: &[Observation]) -> Result<f64> {
+    const SEED: i64 = 1234;
+    tch::manual_seed(SEED);
+    let staged = v.head(&v.vlm(obs)?, obs)?;
+    tch::manual_seed(SEED);
+    let whole = v.predict(obs)?;
+    Ok(staged
+        .f_to_kind(Kind::Float)?
+        .f_sub(&whole.f_to_kind(Kind::Float)?)?
+        .f_abs()?
+        .f_max()?
+        .f_double_value(&[])?)
+}
