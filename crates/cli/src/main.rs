@@ -7,7 +7,9 @@ mod bench_serve;
 mod bench_train;
 mod data_cmd;
 mod demo;
+mod explain_cmd;
 mod init_cmd;
+mod probe_cmd;
 mod serve_cmd;
 mod sim_cmd;
 mod sim_policy;
@@ -56,6 +58,13 @@ enum Command {
     },
     /// One image through a visual-CoT teacher (DA3 or depth), features to a file.
     TeacherFeatures(teacher_features::Args),
+    /// Show what a checkpoint's CoT streams carry: decoded CoT text and probe depth (PNG + page).
+    Explain(explain_cmd::ExplainArgs),
+    /// The depth probe on a checkpoint's frozen visual CoT: train, eval.
+    Probe {
+        #[command(subcommand)]
+        cmd: probe_cmd::ProbeCommand,
+    },
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -94,5 +103,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Data { which } => data_cmd::run(which),
         Command::Sim { cmd } => sim_cmd::run(cmd),
         Command::TeacherFeatures(args) => teacher_features::run(&args),
+        Command::Explain(args) => explain_cmd::run(&args),
+        Command::Probe { cmd } => probe_cmd::run(cmd),
     }
 }

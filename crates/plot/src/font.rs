@@ -1,4 +1,4 @@
-//! A hand-made 3x5 bitmap font (digits, upper-case letters and a little punctuation; lower case
+//! A hand-made 3x5 bitmap font (digits, upper-case letters and common punctuation; lower case
 //! draws as upper case), so labels need no system fonts.
 
 use crate::canvas::fill;
@@ -22,6 +22,21 @@ fn glyph(c: char) -> Option<[u8; 5]> {
         '-' => [0, 0, 7, 0, 0],
         ':' => [0, 2, 0, 2, 0],
         '/' => [1, 1, 2, 4, 4],
+        ',' => [0, 0, 0, 2, 4],
+        ';' => [0, 2, 0, 2, 4],
+        '(' => [1, 2, 2, 2, 1],
+        ')' => [4, 2, 2, 2, 4],
+        '<' => [1, 2, 4, 2, 1],
+        '>' => [4, 2, 1, 2, 4],
+        '[' => [3, 2, 2, 2, 3],
+        ']' => [6, 2, 2, 2, 6],
+        '=' => [0, 7, 0, 7, 0],
+        '+' => [0, 2, 7, 2, 0],
+        '_' => [0, 0, 0, 0, 7],
+        '!' => [2, 2, 2, 0, 2],
+        '?' => [7, 1, 2, 0, 2],
+        '\'' => [2, 2, 0, 0, 0],
+        '|' => [2, 2, 2, 2, 2],
         'A' => [2, 5, 7, 5, 5],
         'B' => [6, 5, 6, 5, 6],
         'C' => [3, 4, 4, 4, 3],

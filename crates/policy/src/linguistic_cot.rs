@@ -98,6 +98,49 @@ impl LinguisticCotHead {
         Ok(ce.f_mul(&weight)?.f_sum(Kind::Float)?.f_div(&count)?)
     }
 
+    /// Teacher-forced next-token predictions for CoT ids `[1, T]` of one sample: the argmax at
+    /// every position given the prefix and the true y_<i, and the mean CE over the T tokens
+    /// (L_lin of this sample). Greedy decoding compounds its first mistake; this does not.
+    pub fn teacher_forced(
+        &self,
+        h_lin: &Tensor,
+        aux: &AuxDecoder,
+        cot_ids: &Tensor,
+    ) -> Result<(Vec<i64>, f64)> {
+        let _guard = tch::no_grad_guard();
+        let t = cot_ids.size().get(1).copied().unwrap_or(0);
+        if cot_ids.size() != [1, t] || t == 0 || h_lin.size().first() != Some(&1) {
+            return Err(PolicyError::input(format!(
+                "teacher forcing takes one sample: H_lin {:?}, CoT ids {:?}",
+                h_lin.size(),
+                cot_ids.size()
+            )));
+        }
+        let prefix = self.prefix(h_lin)?;
+        let n = prefix.size()[1];
+        let tokens = aux.lm.embed(cot_ids)?.f_to_kind(prefix.kind())?;
+        let hidden = aux
+            .lm
+            .forward_embeds(&Tensor::f_cat(&[&prefix, &tokens], 1)?, None, None)?;
+        // position n-1+i predicts y_i
+        let logits = aux
+            .lm
+            .logits(&hidden.f_narrow(1, n - 1, t)?)?
+            .f_squeeze_dim(0)?
+            .f_to_kind(Kind::Float)?;
+        let ce = logits
+            .f_cross_entropy_loss::<Tensor>(
+                &cot_ids.f_squeeze_dim(0)?,
+                None,
+                Reduction::Mean,
+                -100,
+                0.0,
+            )?
+            .double_value(&[]);
+        let argmax = Vec::<i64>::try_from(logits.f_argmax(-1, false)?)?;
+        Ok((argmax, ce))
+    }
+
     /// Greedy decoding of the latent CoT from the prefix of one sample (`h_lin` `[1, N, d]`).
     pub fn decode(
         &self,

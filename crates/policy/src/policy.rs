@@ -382,6 +382,28 @@ impl DualCotPolicy {
         head.decode(&h_lin, aux, max_tokens, eos)
     }
 
+    /// Teacher-forced next-token predictions of one observation's linguistic CoT for the CoT
+    /// ids `cot` (aux-LM vocabulary): the argmax per position and the mean CE.
+    pub fn teacher_forced_cot(
+        &self,
+        obs: &Observation,
+        aux: &AuxDecoder,
+        cot: &[i64],
+    ) -> Result<(Vec<i64>, f64)> {
+        let _guard = tch::no_grad_guard();
+        let head = self.linguistic_cot.as_ref().ok_or_else(|| {
+            PolicyError::input("this policy has no linguistic CoT (cot = none or visual)")
+        })?;
+        let enc = self.encode(std::slice::from_ref(obs))?;
+        let h_lin = enc
+            .h_lin
+            .ok_or_else(|| PolicyError::input("no linguistic queries in the sequence"))?;
+        let ids = Tensor::f_from_slice(cot)?
+            .f_view([1, cot.len() as i64])?
+            .f_to_device(self.device)?;
+        head.teacher_forced(&h_lin, aux, &ids)
+    }
+
     /// The AR-CoT variant of Table 3 for one observation: the VLM first generates `cot_tokens`
     /// tokens of reasoning with a KV cache (no query tokens), then the action head conditions on
     /// the whole sequence. Returns the chunk `[1, H, A]` and the generated ids.

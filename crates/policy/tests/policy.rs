@@ -506,3 +506,38 @@ fn depth_patch_teacher_tiles_the_depth_map() {
         .features(&Tensor::zeros([1, 5, 6], (Kind::Float, Device::Cpu)))
         .is_err());
 }
+
+#[test]
+fn teacher_forced_cot_agrees_with_the_loss_and_with_greedy_decoding() {
+    let _rng = rng_lock();
+    tch::manual_seed(0);
+    let b = batch(
+        &["pick up the red block"],
+        &["<think>the gripper is open; move to the block</think>"],
+    );
+    let policy = build(CotMode::Both, 3);
+    let aux = aux();
+    let ids: Vec<i64> = Vec::try_from(b.targets.cot_ids.get(0)).unwrap();
+    let (argmax, ce) = policy.teacher_forced_cot(&b.obs[0], &aux, &ids).unwrap();
+    assert_eq!(argmax.len(), ids.len());
+    // one sample with a full mask: the mean CE is that sample's L_lin
+    let l_lin = policy
+        .loss(&b.obs, &b.targets, Some(&aux))
+        .unwrap()
+        .linguistic
+        .unwrap();
+    assert!(
+        (ce - l_lin).abs() < 1e-5,
+        "teacher-forced CE {ce} vs L_lin {l_lin}"
+    );
+    // greedy decoding's first token is the teacher-forced prediction at position 0, and
+    // teacher forcing on greedy's own tokens predicts exactly those tokens (KV-cache decoding
+    // and the full forward agree)
+    let greedy = policy
+        .decode_linguistic_cot(&b.obs[0], &aux, 6, None)
+        .unwrap();
+    assert_eq!(greedy[0], argmax[0]);
+    let (again, _) = policy.teacher_forced_cot(&b.obs[0], &aux, &greedy).unwrap();
+    assert_eq!(again, greedy);
+    assert!(policy.teacher_forced_cot(&b.obs[0], &aux, &[]).is_err());
+}

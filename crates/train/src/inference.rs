@@ -138,7 +138,9 @@ impl LoadedPolicy {
             .collect()
     }
 
-    fn observation(&self, input: &ActInput<'_>) -> Result<Observation> {
+    /// The policy's input for one observation: frames through the processor, the instruction
+    /// through the tokenizer, the state normalised.
+    pub fn observation(&self, input: &ActInput<'_>) -> Result<Observation> {
         let images = input
             .images
             .iter()

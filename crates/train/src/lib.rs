@@ -3,19 +3,25 @@
 //! ([`checkpoint`]), dataset samples to policy inputs ([`batch`]), random
 //! checkpoints for tests and serving ([`init`]), JSONL metrics ([`metrics`]) and
 //! their PNG plots ([`plots`]), the teacher-feature cache ([`teacher_cache`]) and the step itself
-//! ([`step`]).
+//! ([`step`]). Inspection: the depth probe on H_vis ([`probe`]), decoded-CoT scoring
+//! ([`cot_match`]), checkpoint frames ([`frames`]), [`explain`] and its PNG panels ([`panel`]).
 
 pub mod aux_pretrain;
 pub mod batch;
 pub mod checkpoint;
 pub mod config;
+pub mod cot_match;
 pub mod da3;
 pub mod error;
+pub mod explain;
+pub mod frames;
 pub mod inference;
 pub mod init;
 pub mod metrics;
 pub mod optim;
+pub mod panel;
 pub mod plots;
+pub mod probe;
 pub mod run;
 pub mod schedule;
 pub mod step;
