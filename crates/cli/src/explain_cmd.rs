@@ -159,6 +159,7 @@ fn frame_from_args(
     let instruction = args
         .instruction
         .clone()
+        .filter(|i| !i.trim().is_empty())
         .context("--image needs --instruction \"...\" (the task the policy is given)")?;
     let mut paths: Vec<&Path> = args.image.iter().map(PathBuf::as_path).collect();
     paths.extend(args.wrist.as_deref());
@@ -244,6 +245,7 @@ fn explanation_json(frame: &Frame, e: &Explanation, files: &[PathBuf]) -> serde_
             "full_tokens": c.full.tokens, "full_exact": c.full.exact,
             "parts_exact": {"state": c.parts[0], "location": c.parts[1], "action": c.parts[2]},
             "teacher_forced_correct": c.forced.correct, "teacher_forced_ce": c.forced_ce,
+            "after_first_correct": c.after_first.correct,
         })),
         "depth": e.depth_scores,
         "files": files,
@@ -331,6 +333,7 @@ fn evaluate(
                 "decoded_cot": d.text, "window_correct": c.window.correct,
                 "window_tokens": c.window.tokens, "first_token": c.first_token(),
                 "teacher_forced_correct": c.forced.correct, "teacher_forced_ce": c.forced_ce,
+                "after_first_correct": c.after_first.correct,
             }));
         })?)
     } else {
@@ -388,8 +391,9 @@ fn evaluate(
         println!(
             "CoT over {} frames: token accuracy {:.4} (training window of {} tokens), exact match \
              {:.4}; whole CoT {:.4} / {:.4} ({} of {} longer than the window, mean {:.1} tokens); \
-             parts exact: State {:.4}, Location {:.4}, Action {:.4}; first token right {:.4}; \
-             teacher-forced token accuracy {:.4}, CE {:.4}",
+             parts exact: State {:.4}, Location {:.4}, Action {:.4}; first token right {:.4}, \
+             token accuracy after the expert's first token {:.4}; teacher-forced token accuracy \
+             {:.4}, CE {:.4}",
             c.frames,
             c.token_accuracy,
             c.window_tokens,
@@ -403,6 +407,7 @@ fn evaluate(
             c.part_exact_match.location,
             c.part_exact_match.action,
             c.first_token_accuracy,
+            c.after_first_token_accuracy,
             c.teacher_forced_token_accuracy,
             c.teacher_forced_ce
         );

@@ -160,6 +160,7 @@ fn probe_and_explain_on_a_trained_checkpoint() {
         "exact_match",
         "teacher_forced_token_accuracy",
         "first_token_accuracy",
+        "after_first_token_accuracy",
     ] {
         let v = summary["cot"][k].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&v), "{k} = {v}");

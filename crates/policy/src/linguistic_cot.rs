@@ -149,8 +149,37 @@ impl LinguisticCotHead {
         max_tokens: usize,
         eos: Option<i64>,
     ) -> Result<Vec<i64>> {
+        self.decode_after(h_lin, aux, &[], max_tokens, eos)
+    }
+
+    /// Greedy decoding that continues after the given leading CoT tokens (e.g. the expert's
+    /// first token, to see the stream without its first-token error). Returns `lead` followed
+    /// by up to `max_tokens − lead.len()` generated ids.
+    pub fn decode_after(
+        &self,
+        h_lin: &Tensor,
+        aux: &AuxDecoder,
+        lead: &[i64],
+        max_tokens: usize,
+        eos: Option<i64>,
+    ) -> Result<Vec<i64>> {
         let _guard = tch::no_grad_guard();
-        let prefix = self.prefix(h_lin)?;
-        Ok(aux.lm.generate_greedy(&prefix, max_tokens, eos)?)
+        let mut prompt = self.prefix(h_lin)?;
+        if !lead.is_empty() {
+            let ids = Tensor::f_from_slice(lead)?
+                .f_view([1, lead.len() as i64])?
+                .f_to_device(prompt.device())?;
+            let tokens = aux.lm.embed(&ids)?.f_to_kind(prompt.kind())?;
+            prompt = Tensor::f_cat(&[&prompt, &tokens], 1)?;
+        }
+        let mut out = lead.to_vec();
+        if lead.last().is_some_and(|&t| Some(t) == eos) {
+            return Ok(out);
+        }
+        out.extend(
+            aux.lm
+                .generate_greedy(&prompt, max_tokens.saturating_sub(lead.len()), eos)?,
+        );
+        Ok(out)
     }
 }

@@ -371,6 +371,19 @@ impl DualCotPolicy {
         max_tokens: usize,
         eos: Option<i64>,
     ) -> Result<Vec<i64>> {
+        self.decode_linguistic_cot_after(obs, aux, &[], max_tokens, eos)
+    }
+
+    /// As [`Self::decode_linguistic_cot`], continuing after the leading CoT tokens `lead`
+    /// (returned first).
+    pub fn decode_linguistic_cot_after(
+        &self,
+        obs: &Observation,
+        aux: &AuxDecoder,
+        lead: &[i64],
+        max_tokens: usize,
+        eos: Option<i64>,
+    ) -> Result<Vec<i64>> {
         let _guard = tch::no_grad_guard();
         let head = self.linguistic_cot.as_ref().ok_or_else(|| {
             PolicyError::input("this policy has no linguistic CoT (cot = none or visual)")
@@ -379,7 +392,7 @@ impl DualCotPolicy {
         let h_lin = enc
             .h_lin
             .ok_or_else(|| PolicyError::input("no linguistic queries in the sequence"))?;
-        head.decode(&h_lin, aux, max_tokens, eos)
+        head.decode_after(&h_lin, aux, lead, max_tokens, eos)
     }
 
     /// Teacher-forced next-token predictions of one observation's linguistic CoT for the CoT

@@ -539,5 +539,21 @@ fn teacher_forced_cot_agrees_with_the_loss_and_with_greedy_decoding() {
     assert_eq!(greedy[0], argmax[0]);
     let (again, _) = policy.teacher_forced_cot(&b.obs[0], &aux, &greedy).unwrap();
     assert_eq!(again, greedy);
+    // decoding after a given first token: greedy's own first token changes nothing; another
+    // one continues with what teacher forcing predicts after it
+    let after = |lead: &[i64]| {
+        policy
+            .decode_linguistic_cot_after(&b.obs[0], &aux, lead, 6, None)
+            .unwrap()
+    };
+    assert_eq!(after(&greedy[..1]), greedy);
+    let other = (greedy[0] + 1) % 500;
+    let cont = after(&[other]);
+    assert_eq!(cont.len(), 6);
+    assert_eq!(cont[0], other);
+    let (forced, _) = policy
+        .teacher_forced_cot(&b.obs[0], &aux, &[other, 0])
+        .unwrap();
+    assert_eq!(cont[1], forced[1]);
     assert!(policy.teacher_forced_cot(&b.obs[0], &aux, &[]).is_err());
 }

@@ -68,15 +68,18 @@ pub struct FrameCot {
     /// Teacher-forced next-token argmax against the training target, and its mean CE.
     pub forced: IdScore,
     pub forced_ce: f64,
+    /// Greedy decoding continued after the expert's first token, against the training target.
+    pub after_first: IdScore,
 }
 
 impl FrameCot {
-    /// Scores greedy ids and teacher-forced argmax ids against the training target `window`
-    /// and the whole CoT `full` (ids), and the decoded text against the expert's by part.
+    /// Scores greedy ids, greedy ids after the expert's first token and teacher-forced argmax
+    /// ids against the training target `window` and the whole CoT `full` (ids), and the
+    /// decoded text against the expert's by part.
     pub fn score(
         (window, full): (&[i64], &[i64]),
         (expected, decoded): (&str, &str),
-        greedy: &[i64],
+        (greedy, after_first): (&[i64], &[i64]),
         forced: (&[i64], f64),
     ) -> Self {
         Self {
@@ -86,6 +89,7 @@ impl FrameCot {
             parts: part_matches(expected, decoded),
             forced: score_ids(window, forced.0),
             forced_ce: forced.1,
+            after_first: score_ids(window, after_first),
         }
     }
 
@@ -104,6 +108,7 @@ pub struct CotTally {
     forced: (usize, usize),
     forced_ce: f64,
     first: usize,
+    after_first: (usize, usize),
     parts: [usize; 3],
     parts_present: [usize; 3],
     truncated: usize,
@@ -122,6 +127,8 @@ impl CotTally {
         self.forced.1 += f.forced.correct;
         self.forced_ce += f.forced_ce;
         self.first += usize::from(f.first_token());
+        self.after_first.0 += f.after_first.tokens;
+        self.after_first.1 += f.after_first.correct;
         self.truncated += usize::from(f.truncated);
         for (k, present) in parts(expected).iter().enumerate() {
             self.parts[k] += usize::from(f.parts[k]);
@@ -145,6 +152,7 @@ impl CotTally {
                 self.forced_ce / self.frames as f64
             },
             first_token_accuracy: ratio(self.first, self.frames),
+            after_first_token_accuracy: ratio(self.after_first.1, self.after_first.0),
             mean_expert_tokens: ratio(self.full.0, self.frames),
             frames_truncated: self.truncated,
             part_exact_match: PartMatch {
@@ -182,6 +190,9 @@ pub struct CotSummary {
     pub teacher_forced_ce: f64,
     /// Frames whose greedy first token is the expert's.
     pub first_token_accuracy: f64,
+    /// Position-wise accuracy over the training targets of greedy decoding continued after the
+    /// expert's first token (what greedy gives without its first-token error).
+    pub after_first_token_accuracy: f64,
     pub mean_expert_tokens: f64,
     /// Frames whose expert CoT is longer than the training window.
     pub frames_truncated: usize,
@@ -230,11 +241,21 @@ mod tests {
         assert_eq!(part_matches(COT, COT), [true; 3]);
         let mut t = CotTally::default();
         // frame 1: exact in the window, the whole CoT is longer; teacher forcing all right
-        let f1 = FrameCot::score((&[1, 2], &[1, 2, 3]), (COT, COT), &[1, 2], (&[1, 2], 0.5));
+        let f1 = FrameCot::score(
+            (&[1, 2], &[1, 2, 3]),
+            (COT, COT),
+            (&[1, 2], &[1, 2]),
+            (&[1, 2], 0.5),
+        );
         assert!(f1.truncated && f1.first_token());
         t.add(&f1, COT);
         // frame 2: first token wrong; teacher forcing half right
-        let f2 = FrameCot::score((&[1, 2], &[1, 2]), (COT, &other), &[0, 2], (&[1, 0], 1.5));
+        let f2 = FrameCot::score(
+            (&[1, 2], &[1, 2]),
+            (COT, &other),
+            (&[0, 2], &[1, 9]),
+            (&[1, 0], 1.5),
+        );
         assert!(!f2.truncated && !f2.first_token());
         t.add(&f2, COT);
         let s = t.summary(2);
@@ -249,5 +270,6 @@ mod tests {
         assert!((s.teacher_forced_token_accuracy - 0.75).abs() < 1e-12);
         assert!((s.teacher_forced_ce - 1.0).abs() < 1e-12);
         assert_eq!(s.first_token_accuracy, 0.5);
+        assert!((s.after_first_token_accuracy - 0.75).abs() < 1e-12);
     }
 }

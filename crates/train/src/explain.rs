@@ -273,14 +273,20 @@ impl Explainer {
             .as_ref()
             .ok_or_else(|| input("no aux LM loaded to decode the linguistic CoT"))?;
         let (window, full, _) = cot.targets(expert)?;
-        let (argmax, ce) =
-            self.loaded
-                .policy
-                .teacher_forced_cot(&self.observation(f)?, &cot.aux, &window)?;
+        let obs = self.observation(f)?;
+        let policy = &self.loaded.policy;
+        let (argmax, ce) = policy.teacher_forced_cot(&obs, &cot.aux, &window)?;
+        let after = policy.decode_linguistic_cot_after(
+            &obs,
+            &cot.aux,
+            &window[..1],
+            cot.max_new,
+            cot.eos,
+        )?;
         Ok(FrameCot::score(
             (&window, &full),
             (expert, &decoded.text),
-            &decoded.ids,
+            (&decoded.ids, &after),
             (&argmax, ce),
         ))
     }

@@ -338,7 +338,8 @@ pub fn write_page(
             "Token accuracy of greedy decoding (position-wise over the expert's tokens): {}/{} \
              ({:.1} %) of the training target (first tokens + end token), exact: {}; {}/{} \
              ({:.1} %) of the whole CoT, exact: {}. Parts equal to the expert's: State {}, \
-             Location {}, Action {}. Teacher-forced (the expert's previous tokens fed in): {}/{} \
+             Location {}, Action {}. Greedy decoding continued after the expert's first token: \
+             {}/{} ({:.1} %). Teacher-forced (the expert's previous tokens fed in): {}/{} \
              ({:.1} %) next tokens right, CE {:.3} nats/token.\n",
             w.correct,
             w.tokens,
@@ -351,6 +352,9 @@ pub fn write_page(
             yes(c.parts[0]),
             yes(c.parts[1]),
             yes(c.parts[2]),
+            c.after_first.correct,
+            c.after_first.tokens,
+            pct(c.after_first.correct, c.after_first.tokens),
             c.forced.correct,
             c.forced.tokens,
             pct(c.forced.correct, c.forced.tokens),
