@@ -20,8 +20,8 @@ Rust side, each variant as VLM stage / action head / total over interleaved runs
   Euler steps a <- a + v(a, k/K)/K.
 
 The last output line is one JSON object: {"variants": {"non_cot" | "ar_cot" | "parallel_cot":
-{"vlm_ms", "head_ms", "total_ms", "vlm": {...}, ...}}, "params": {"vlm", "head"}, "torch",
-"transformers"}.
+{"vlm_ms", "head_ms", "total_ms", "vlm": {...}, "samples": {"vlm": [ms, ...], ...}, ...}},
+"params": {"vlm", "head"}, "torch", "transformers"}.
 """
 
 from __future__ import annotations
@@ -289,7 +289,11 @@ def main() -> None:
     variants = {}
     for k in keys:
         parts = {p: summary(samples[k][p]) for p in ("vlm", "head", "total")}
-        variants[k] = {f"{p}_ms": parts[p]["median_ms"] for p in parts} | parts | {"context_len": context_len[k]}
+        variants[k] = (
+            {f"{p}_ms": parts[p]["median_ms"] for p in parts}
+            | parts
+            | {"context_len": context_len[k], "samples": samples[k]}
+        )
     result = {
         "variants": variants,
         "params": {

@@ -165,16 +165,20 @@ fn pytorch_eager_reference_times_the_same_variants() {
         "--preset",
         "tiny",
         "--runs",
-        "2",
+        "1",
         "--warmup",
         "0",
         "--cot-tokens",
         "4",
+        "--rounds",
+        "2",
         "--reference",
         python.to_str().unwrap(),
     ]);
+    // two rounds of one run each on both sides, pooled
     check_variants(&json, 2);
     let reference = &json["reference"];
+    assert_eq!(reference["rounds"], 2);
     // same shapes: the Rust side checks the parameter counts and fails otherwise
     assert_eq!(reference["params"], json["params"]);
     for key in VARIANTS {
@@ -202,6 +206,7 @@ fn bad_arguments_are_errors() {
             vec!["DiT preset", "xl"],
         ),
         (vec!["--runs", "0"], vec!["--runs"]),
+        (vec!["--rounds", "0"], vec!["--rounds"]),
         (vec!["--dtype", "f16"], vec!["f32 or bf16"]),
         (
             vec!["--checkpoint", "/nonexistent/ckpt"],

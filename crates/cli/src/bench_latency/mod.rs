@@ -34,9 +34,13 @@ pub struct Args {
     /// Timed runs per variant (variants interleaved run by run).
     #[arg(long, default_value_t = 20)]
     runs: usize,
-    /// Untimed runs per variant first.
+    /// Untimed runs per variant at the start of each round.
     #[arg(long, default_value_t = 3)]
     warmup: usize,
+    /// Rounds of (dualcot runs, then reference runs); medians pool all rounds, so a shared
+    /// machine's load drift falls on both sides alike.
+    #[arg(long, default_value_t = 1)]
+    rounds: usize,
     /// CoT tokens the AR-CoT variant generates before acting (L).
     #[arg(long, default_value_t = 64)]
     cot_tokens: usize,
@@ -61,8 +65,8 @@ pub fn run(args: &Args) -> Result<()> {
     if !matches!(kind, tch::Kind::Float | tch::Kind::BFloat16) {
         bail!("--dtype {}: bench latency runs f32 or bf16", args.dtype);
     }
-    if args.runs == 0 {
-        bail!("--runs must be at least 1");
+    if args.runs == 0 || args.rounds == 0 {
+        bail!("--runs and --rounds must be at least 1");
     }
     if args.images == 0 {
         bail!("--images must be at least 1");
@@ -71,10 +75,25 @@ pub fn run(args: &Args) -> Result<()> {
     let setup = setup::Setup::build(args, device, kind)?;
     let variants = setup.variants(args.cot_tokens);
     let _guard = tch::no_grad_guard();
-    let measured = timing::measure(&variants, &setup.obs, device, args.warmup, args.runs)?;
-    let reference = match &args.reference {
-        Some(python) => Some(reference::run(python, args, &setup, &variants)?),
-        None => None,
+    let mut samples: Vec<timing::Samples> = variants.iter().map(|_| Default::default()).collect();
+    let mut eager = Vec::new();
+    for _ in 0..args.rounds {
+        timing::round(
+            &variants,
+            &setup.obs,
+            device,
+            args.warmup,
+            args.runs,
+            &mut samples,
+        )?;
+        if let Some(python) = &args.reference {
+            eager.push(reference::run(python, args, &setup, &variants)?);
+        }
+    }
+    let measured = timing::summarise(&variants, &setup.obs, samples)?;
+    let reference = match eager.is_empty() {
+        true => None,
+        false => Some(reference::pool(eager)?),
     };
     let report = report::Report::new(args, &setup, &variants, measured, reference)?;
     report.print_tables();

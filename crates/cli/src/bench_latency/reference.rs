@@ -7,6 +7,7 @@ use super::setup::{parameters, Setup};
 use super::timing::Variant;
 use super::Args;
 use anyhow::{bail, Context, Result};
+use models::bench::Timings;
 use policy::sequence::layout;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -60,7 +61,8 @@ fn spec(args: &Args, setup: &Setup, variants: &[Variant]) -> Result<serde_json::
     }))
 }
 
-/// Runs the reference and returns its JSON line, after checking it built the same shapes.
+/// Runs one round of the reference and returns its JSON line, after checking it built the same
+/// shapes.
 pub fn run(
     python: &Path,
     args: &Args,
@@ -87,4 +89,29 @@ pub fn run(
         }
     }
     Ok(result)
+}
+
+/// The rounds' JSON lines as one: the first's metadata, each variant's medians over the pooled
+/// per-run samples (`samples.{vlm,head,total}`, in ms).
+pub fn pool(rounds: Vec<serde_json::Value>) -> Result<serde_json::Value> {
+    let mut pooled = rounds[0].clone();
+    for key in ["non_cot", "ar_cot", "parallel_cot"] {
+        let mut v = rounds[0]["variants"][key].clone();
+        for part in ["vlm", "head", "total"] {
+            let mut all = Vec::new();
+            for r in &rounds {
+                let ms: Vec<f64> =
+                    serde_json::from_value(r["variants"][key]["samples"][part].clone())
+                        .with_context(|| format!("the reference's {key}.samples.{part}"))?;
+                all.extend(ms);
+            }
+            let t = Timings::from_samples(all);
+            v[format!("{part}_ms")] = t.median_ms.into();
+            v[part] = serde_json::to_value(&t)?;
+        }
+        v.as_object_mut().map(|o| o.remove("samples"));
+        pooled["variants"][key] = v;
+    }
+    pooled["rounds"] = rounds.len().into();
+    Ok(pooled)
 }

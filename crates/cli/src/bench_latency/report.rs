@@ -37,7 +37,7 @@ impl Report {
         };
         let mut header = format!(
             "Table 3 layout: VLM {} + DiT {}, {} {}, libtorch threads {}, {weights}; {} image(s), \
-             K = {} Euler steps, chunk {}; medians of {} runs after {} warm-up (ms)",
+             K = {} Euler steps, chunk {}; medians of {} runs x {} round(s), {} warm-up runs per round (ms)",
             setup.vlm_name,
             setup.dit_name,
             args.device,
@@ -47,6 +47,7 @@ impl Report {
             pc.euler_steps,
             pc.horizon,
             args.runs,
+            args.rounds,
             args.warmup
         );
         if !setup.fresh_parallel.is_empty() {
@@ -91,6 +92,7 @@ impl Report {
             "threads": args.threads,
             "weights": setup.weights,
             "runs": args.runs,
+            "rounds": args.rounds,
             "warmup": args.warmup,
             "cot_tokens": args.cot_tokens,
             "euler_steps": pc.euler_steps,

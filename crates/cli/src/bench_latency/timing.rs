@@ -122,29 +122,39 @@ fn run_once(v: &Variant, obs: &[Observation], device: Device) -> Result<(f64, f6
     Ok((ms(start, mid), ms(mid, end), ms(start, end)))
 }
 
-/// Warm-up, then `runs` interleaved timed runs of every variant, then the check that the timed
-/// stages give the chunk `predict` gives.
-pub fn measure(
+/// One round: warm-up, then `runs` interleaved timed runs of every variant, appended to
+/// `samples` (one entry per variant).
+pub fn round(
     variants: &[Variant],
     obs: &[Observation],
     device: Device,
     warmup: usize,
     runs: usize,
-) -> Result<Vec<Measured>> {
+    samples: &mut [Samples],
+) -> Result<()> {
     for _ in 0..warmup {
         for v in variants {
             run_once(v, obs, device)?;
         }
     }
-    let mut samples: Vec<Samples> = variants.iter().map(|_| Samples::default()).collect();
     for _ in 0..runs {
-        for (v, s) in variants.iter().zip(&mut samples) {
+        for (v, s) in variants.iter().zip(samples.iter_mut()) {
             let (vlm, head, total) = run_once(v, obs, device)?;
             s.vlm.push(vlm);
             s.head.push(head);
             s.total.push(total);
         }
     }
+    Ok(())
+}
+
+/// Medians of the pooled samples, and the check that the timed stages give the chunk
+/// `predict` gives.
+pub fn summarise(
+    variants: &[Variant],
+    obs: &[Observation],
+    samples: Vec<Samples>,
+) -> Result<Vec<Measured>> {
     variants
         .iter()
         .zip(samples)
