@@ -76,11 +76,6 @@ impl<'a> Variant<'a> {
             None => self.policy.predict(obs)?,
         })
     }
-
-    /// Sequence length the head cross-attends to, for the report.
-    pub fn context_len(&self, obs: &[Observation]) -> Result<i64> {
-        Ok(self.vlm(obs)?.hidden.size()[1])
-    }
 }
 
 /// Per-run samples of one variant, in ms.
@@ -159,28 +154,32 @@ pub fn summarise(
         .iter()
         .zip(samples)
         .map(|(v, s)| {
+            let (max_abs_diff_vs_predict, context_len) = staged_vs_predict(v, obs)?;
             Ok(Measured {
                 vlm: Timings::from_samples(s.vlm),
                 head: Timings::from_samples(s.head),
                 total: Timings::from_samples(s.total),
-                max_abs_diff_vs_predict: staged_vs_predict(v, obs)?,
-                context_len: v.context_len(obs)?,
+                max_abs_diff_vs_predict,
+                context_len,
             })
         })
         .collect()
 }
 
-/// The chunk of the timed stages and of the policy's `predict` from the same seed, max |Δ|.
-pub fn staged_vs_predict(v: &Variant, obs: &[Observation]) -> Result<f64> {
+/// The chunk of the timed stages and of the policy's `predict` from the same seed: max |Δ|,
+/// and the sequence length the head cross-attended to.
+pub fn staged_vs_predict(v: &Variant, obs: &[Observation]) -> Result<(f64, i64)> {
     const SEED: i64 = 1234;
     tch::manual_seed(SEED);
-    let staged = v.head(&v.vlm(obs)?, obs)?;
+    let features = v.vlm(obs)?;
+    let staged = v.head(&features, obs)?;
     tch::manual_seed(SEED);
     let whole = v.predict(obs)?;
-    Ok(staged
+    let diff = staged
         .f_to_kind(Kind::Float)?
         .f_sub(&whole.f_to_kind(Kind::Float)?)?
         .f_abs()?
         .f_max()?
-        .f_double_value(&[])?)
+        .f_double_value(&[])?;
+    Ok((diff, features.hidden.size()[1]))
 }
