@@ -153,14 +153,13 @@ fn reference_python() -> Option<PathBuf> {
     ok.then_some(python)
 }
 
+/// Needs a Python with transformers, which CI does not install: run it by hand with
+/// `cargo test --release -p cli --test bench_latency_cli -- --ignored`.
 #[test]
+#[ignore = "needs a Python with transformers (DUALCOT_REFERENCE_PYTHON or .venv-goldens)"]
 fn pytorch_eager_reference_times_the_same_variants() {
-    let Some(python) = reference_python() else {
-        eprintln!(
-            "no Python with transformers (DUALCOT_REFERENCE_PYTHON or .venv-goldens): not run"
-        );
-        return;
-    };
+    let python = reference_python()
+        .expect("no Python with transformers (DUALCOT_REFERENCE_PYTHON or .venv-goldens)");
     let (stdout, json) = bench(&[
         "--preset",
         "tiny",

@@ -398,6 +398,12 @@ impl DualCotPolicy {
         eos: Option<i64>,
     ) -> Result<Vec<i64>> {
         let _guard = tch::no_grad_guard();
+        let (head, h_lin) = self.linguistic_of(obs)?;
+        head.decode_after(&h_lin, aux, lead, max_tokens, eos)
+    }
+
+    /// The linguistic CoT head and H_lin of one observation (one VLM forward).
+    fn linguistic_of(&self, obs: &Observation) -> Result<(&LinguisticCotHead, Tensor)> {
         let head = self.linguistic_cot.as_ref().ok_or_else(|| {
             PolicyError::input("this policy has no linguistic CoT (cot = none or visual)")
         })?;
@@ -405,7 +411,7 @@ impl DualCotPolicy {
         let h_lin = enc
             .h_lin
             .ok_or_else(|| PolicyError::input("no linguistic queries in the sequence"))?;
-        head.decode_after(&h_lin, aux, lead, max_tokens, eos)
+        Ok((head, h_lin))
     }
 
     /// Teacher-forced next-token predictions of one observation's linguistic CoT for the CoT
@@ -417,13 +423,7 @@ impl DualCotPolicy {
         cot: &[i64],
     ) -> Result<(Vec<i64>, f64)> {
         let _guard = tch::no_grad_guard();
-        let head = self.linguistic_cot.as_ref().ok_or_else(|| {
-            PolicyError::input("this policy has no linguistic CoT (cot = none or visual)")
-        })?;
-        let enc = self.encode(std::slice::from_ref(obs))?;
-        let h_lin = enc
-            .h_lin
-            .ok_or_else(|| PolicyError::input("no linguistic queries in the sequence"))?;
+        let (head, h_lin) = self.linguistic_of(obs)?;
         let ids = Tensor::f_from_slice(cot)?
             .f_view([1, cot.len() as i64])?
             .f_to_device(self.device)?;
