@@ -37,6 +37,10 @@ pub struct RecordArgs {
     pub gripper_glitch: f32,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// First initial state of each task: episodes start from states F..F+E (e.g. a held-out
+    /// set after the demonstrations' 0..E).
+    #[arg(long, default_value_t = 0)]
+    pub first_init: usize,
     /// Store RGB cameras as AV1 video instead of PNG.
     #[arg(long)]
     pub video: bool,
@@ -58,6 +62,7 @@ impl RecordArgs {
             noise: 0.05,
             gripper_glitch: 0.02,
             seed: 0,
+            first_init: 0,
             video: false,
         }
     }
@@ -137,7 +142,7 @@ pub fn run(args: &RecordArgs) -> Result<()> {
     for suite in &suites {
         bar.set_message(suite.name());
         for task in 0..suite.tasks().len() {
-            for init in 0..args.episodes_per_task {
+            for init in args.first_init..args.first_init + args.episodes_per_task {
                 let ep = record_episode(*suite, task, init, &record).with_context(|| {
                     format!("recording {} task {task} init {init}", suite.name())
                 })?;

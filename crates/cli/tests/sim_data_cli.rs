@@ -105,3 +105,53 @@ fn recorded_demonstrations_read_back_as_a_lerobot_dataset() {
     );
     assert!(!info["frame"]["task"].as_str().unwrap().is_empty());
 }
+
+#[test]
+fn first_init_records_from_later_initial_states_and_names_one_out_of_range() {
+    let base = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sim-record-first-init");
+    let first_cot = |first: &str| {
+        let out = base.join(first);
+        let _ = std::fs::remove_dir_all(&out);
+        let dir = out.to_str().unwrap();
+        dualcot(&[
+            "sim",
+            "record",
+            "--suite",
+            "spatial",
+            "--episodes-per-task",
+            "1",
+            "--first-init",
+            first,
+            "--out",
+            dir,
+        ]);
+        let info = last_json(&dualcot(&[
+            "data",
+            "inspect",
+            dir,
+            "--episode",
+            "0",
+            "--frame",
+            "0",
+            "--json",
+        ]));
+        info["frame"]["cot"].as_str().unwrap().to_owned()
+    };
+    // the CoT states the objects' positions, which jitter between initial states
+    assert_ne!(first_cot("0"), first_cot("49"));
+    let out = Command::new(env!("CARGO_BIN_EXE_dualcot"))
+        .args([
+            "sim",
+            "record",
+            "--suite",
+            "spatial",
+            "--episodes-per-task",
+            "2",
+        ])
+        .args(["--first-init", "49", "--out"])
+        .arg(base.join("past-the-end"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && stderr.contains("50"), "{stderr}");
+}

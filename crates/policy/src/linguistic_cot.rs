@@ -48,6 +48,31 @@ impl LinguisticCotHead {
         })
     }
 
+    /// Starts P_lin out writing the aux LM's embedding of `start` into every prefix slot (bias
+    /// = that embedding, weight scaled by 0.01): a fresh policy's prefix is then what the frozen
+    /// LM was pretrained to continue from, not random vectors it never saw (which raised L_lin
+    /// above the LM's own CE), and training moves it from there.
+    pub fn start_at(&self, aux: &AuxDecoder, start: i64) -> Result<()> {
+        let _guard = tch::no_grad_guard();
+        let bias = self
+            .p_lin
+            .bias
+            .as_ref()
+            .ok_or_else(|| PolicyError::input("P_lin has no bias"))?;
+        let ids = Tensor::f_from_slice(&[start])?.f_to_device(bias.device())?;
+        let embedding = aux.lm.embed(&ids)?.f_view([-1])?.f_to_kind(bias.kind())?;
+        if embedding.size() != bias.size() {
+            return Err(PolicyError::input(format!(
+                "the aux LM's embedding has width {:?}, P_lin writes {:?}",
+                embedding.size(),
+                bias.size()
+            )));
+        }
+        bias.shallow_clone().f_copy_(&embedding)?;
+        let _scaled = self.p_lin.weight.shallow_clone().f_mul_scalar_(0.01)?;
+        Ok(())
+    }
+
     /// The prefix P_lin(H_lin) `[B, N, d_aux]`.
     pub fn prefix(&self, h_lin: &Tensor) -> Result<Tensor> {
         Ok(self.p_lin.forward(h_lin)?)

@@ -376,6 +376,15 @@ impl DualCotPolicy {
         )
     }
 
+    /// Starts the linguistic stream's P_lin out writing the aux LM's `start` token (see
+    /// [`LinguisticCotHead::start_at`]); nothing to do without the stream.
+    pub fn start_linguistic_prefix_at(&self, aux: &AuxDecoder, start: i64) -> Result<()> {
+        match &self.linguistic_cot {
+            Some(head) => head.start_at(aux, start),
+            None => Ok(()),
+        }
+    }
+
     /// Greedy decoding of the latent linguistic CoT of one observation through the aux LM.
     pub fn decode_linguistic_cot(
         &self,

@@ -7,7 +7,7 @@ use models::processor::ImageProcessor;
 use models::prompt::Tokenizer;
 use models::qwen3_vl::Qwen3VlConfig;
 use policy::action_head::DitConfig;
-use policy::linguistic_cot::AuxDecoder;
+use policy::linguistic_cot::{AuxDecoder, LinguisticCotHead};
 use policy::sequence::PromptTokens;
 use policy::visual_cot::{PooledProjectionTeacher, Teacher};
 use policy::{CotMode, DualCotPolicy, ImageInput, Observation, PolicyConfig, Targets};
@@ -592,4 +592,41 @@ fn teacher_forced_cot_agrees_with_the_loss_and_with_greedy_decoding() {
         .unwrap();
     assert_eq!(cont[1], forced[1]);
     assert!(policy.teacher_forced_cot(&b.obs[0], &aux, &[]).is_err());
+}
+
+#[test]
+fn p_lin_starts_out_writing_the_aux_lm_start_token() {
+    let _rng = rng_lock();
+    tch::manual_seed(0);
+    let aux = aux();
+    let start = tokenizer().token_id("<|im_start|>").unwrap();
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let head = LinguisticCotHead::new(vs.root(), 64, aux.width()).unwrap();
+    let h_lin = Tensor::randn([2, 4, 64], (Kind::Float, Device::Cpu));
+    let embedding = aux
+        .lm
+        .embed(&Tensor::from_slice(&[start]))
+        .unwrap()
+        .view([1, 1, -1]);
+    let gap = |head: &LinguisticCotHead| {
+        let prefix = head.prefix(&h_lin).unwrap();
+        let scale = embedding.abs().max().double_value(&[]);
+        (prefix - &embedding).abs().max().double_value(&[]) / scale
+    };
+    let before = gap(&head);
+    head.start_at(&aux, start).unwrap();
+    let after = gap(&head);
+    assert!(
+        after < 0.05 && before > 1.0,
+        "prefix vs the start embedding (relative max gap): {before} before, {after} after"
+    );
+    // it still depends on H_lin, so L_lin's gradient reaches the VLM from the first step
+    let other = head
+        .prefix(&Tensor::randn([2, 4, 64], (Kind::Float, Device::Cpu)))
+        .unwrap();
+    assert!(!head.prefix(&h_lin).unwrap().equal(&other));
+    // a head of another width is refused, naming both widths
+    let narrow = LinguisticCotHead::new(vs.root() / "narrow", 64, 8).unwrap();
+    let err = narrow.start_at(&aux, start).unwrap_err().to_string();
+    assert!(err.contains("width"), "{err}");
 }

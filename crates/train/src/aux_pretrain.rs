@@ -9,6 +9,8 @@ use models::checkpoint::{save_safetensors, write_atomic};
 use models::prompt::Tokenizer;
 use models::qwen3::{Qwen3Lm, TextConfig};
 use policy::linguistic_cot::AuxDecoder;
+#[allow(unused_imports)] // named in the docs
+use policy::linguistic_cot::LinguisticCotHead;
 use std::path::Path;
 use tch::nn::VarStore;
 use tch::{Device, Reduction, Tensor};
@@ -18,17 +20,24 @@ pub struct PretrainConfig {
     pub steps: u64,
     pub batch_size: usize,
     pub lr: f64,
+    /// CoT tokens per text, end token included (the policy's `max_cot_tokens`).
     pub max_tokens: usize,
+    /// Start tokens before each text: the policy's N linguistic queries, so positions match.
+    pub prefix_len: usize,
     pub seed: u64,
 }
 
-/// Trains a fresh LM of shape `cfg` on `texts` (each followed by `end`), returns it frozen,
-/// with the per-step losses.
+/// Trains a fresh LM of shape `cfg` on `texts`, each as `start × prefix_len, text, end`,
+/// returns it frozen, with the per-step losses. The start tokens are never targets: they stand
+/// where the policy's N prefix vectors P_lin(H_lin) will stand, at the same positions (and a
+/// fresh policy's P_lin writes them, see [`LinguisticCotHead::start_at`]), so the CoT's first
+/// token (`<think>`) is learnt as a target like every other and a fresh policy's L_lin starts
+/// at this LM's CE.
 pub fn pretrain_aux_lm(
     cfg: &TextConfig,
     tokenizer: &Tokenizer,
     texts: &[String],
-    end: i64,
+    (start, end): (i64, i64),
     pc: &PretrainConfig,
     device: Device,
 ) -> Result<(AuxDecoder, Vec<f64>)> {
@@ -43,8 +52,10 @@ pub fn pretrain_aux_lm(
     let corpus: Vec<Vec<i64>> = texts
         .iter()
         .map(|t| {
-            let mut ids = tokenizer.encode(t)?;
-            ids.truncate(pc.max_tokens.saturating_sub(1));
+            // the policy's targets: at most `max_tokens − 1` CoT tokens, then `end`
+            let mut ids = vec![start; pc.prefix_len.max(1)];
+            ids.extend(tokenizer.encode(t)?);
+            ids.truncate(pc.prefix_len.max(1) + pc.max_tokens.saturating_sub(1));
             ids.push(end);
             Ok(ids)
         })
@@ -57,11 +68,17 @@ pub fn pretrain_aux_lm(
         total_steps: pc.steps,
         floor: 0.1,
     };
+    // a seeded shuffle: callers pass sorted, deduplicated texts, and batches taken in that order
+    // would show the LM one task's CoTs at a time (and, in a short stage, only the first few)
+    let order = Vec::<i64>::try_from(Tensor::f_randperm(
+        corpus.len() as i64,
+        (tch::Kind::Int64, Device::Cpu),
+    )?)?;
     let mut losses = Vec::with_capacity(pc.steps as usize);
     let mut cursor = 0usize;
     for step in 0..pc.steps {
         let rows: Vec<&Vec<i64>> = (0..pc.batch_size)
-            .map(|k| &corpus[(cursor + k) % corpus.len()])
+            .map(|k| &corpus[order[(cursor + k) % corpus.len()] as usize])
             .collect();
         cursor = (cursor + pc.batch_size) % corpus.len();
         let t = rows.iter().map(|r| r.len()).max().unwrap_or(1) as i64;
@@ -73,6 +90,8 @@ pub fn pretrain_aux_lm(
             let base = r * t as usize;
             ids[base..base + row.len()].copy_from_slice(row);
             labels[base..base + row.len()].copy_from_slice(row);
+            // the starts after the first are not targets either
+            labels[base..base + pc.prefix_len.max(1).min(row.len())].fill(-100);
             mask[base..base + row.len()].iter_mut().for_each(|m| *m = 1);
         }
         let shape = [b, t];

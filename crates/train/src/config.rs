@@ -110,6 +110,8 @@ pub struct DataSection {
     /// Action dimensions left unnormalised (e.g. the gripper, as starVLA does on LIBERO).
     #[serde(default)]
     pub action_passthrough: Vec<usize>,
+    /// CoT tokens per frame kept as the L_lin target, end token included (longer CoTs are cut;
+    /// the demo's run uses 224, which holds a whole CoT of the embedded benchmark).
     #[serde(default = "max_cot_tokens")]
     pub max_cot_tokens: usize,
     #[serde(default = "two")]

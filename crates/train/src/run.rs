@@ -198,13 +198,17 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                 batch_size: 16,
                 lr: 3e-3,
                 max_tokens: cfg.data.max_cot_tokens,
+                prefix_len: usize::try_from(cfg.model.linguistic_queries).unwrap_or(1),
                 seed: cfg.optim.seed,
             };
             let (aux, losses) = pretrain_aux_lm(
                 &lm_cfg,
                 &tokenizer,
                 &texts,
-                tokenizer.token_id("<|im_end|>")?,
+                (
+                    tokenizer.token_id("<|im_start|>")?,
+                    tokenizer.token_id("<|im_end|>")?,
+                ),
                 &pc,
                 device,
             )?;
@@ -260,6 +264,10 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     )?;
     if cfg.model.vlm_preset.is_none() {
         policy.load_vlm(vlm_dir)?;
+    }
+    if let Some(aux) = &aux {
+        // where the aux LM's pretraining put its prefix (a resumed run loads P_lin over this)
+        policy.start_linguistic_prefix_at(aux, tokenizer.token_id("<|im_start|>")?)?;
     }
 
     // CoT targets are tokenised for the aux LM: its own tokenizer.json when it has one

@@ -363,9 +363,12 @@ fn aux_lm_pretraining_learns_the_cot_corpus_and_round_trips() {
         batch_size: 6,
         lr: 3e-3,
         max_tokens: 64,
+        prefix_len: 4,
         seed: 0,
     };
-    let (aux, losses) = pretrain_aux_lm(&cfg, &tok, &texts, 502, &pc, Device::Cpu).unwrap();
+    let start = tok.token_id("<|im_start|>").unwrap();
+    let (aux, losses) =
+        pretrain_aux_lm(&cfg, &tok, &texts, (start, 502), &pc, Device::Cpu).unwrap();
     let (first, last) = (losses[0], losses[losses.len() - 1]);
     println!(
         "aux LM pretraining: CE {first:.3} -> {last:.3} in {} steps",
@@ -376,6 +379,20 @@ fn aux_lm_pretraining_learns_the_cot_corpus_and_round_trips() {
         aux.vs.variables().values().all(|t| !t.requires_grad()),
         "frozen after pretraining"
     );
+    // The CoT's first token is a target too: after the start tokens (where the policy's prefix
+    // will stand) the LM predicts `<think>`.
+    let think = tok.token_id("<think>").unwrap();
+    let first_token = aux
+        .lm
+        .generate_greedy(
+            &aux.lm
+                .embed(&Tensor::from_slice(&[start; 4]).unsqueeze(0))
+                .unwrap(),
+            1,
+            None,
+        )
+        .unwrap();
+    assert_eq!(first_token, vec![think], "first CoT token after the start");
     let dir = scratch("aux-lm");
     save_aux_lm(&aux, &cfg, &tok_path, &dir).unwrap();
     let reloaded = AuxDecoder::from_pretrained(&dir, Device::Cpu, Kind::Float).unwrap();
