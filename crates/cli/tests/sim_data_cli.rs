@@ -17,6 +17,21 @@ fn dualcot(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// `dualcot sim record --suite SUITE --episodes-per-task 1 [EXTRA...] --out DIR`.
+fn record_one_per_task(suite: &str, extra: &[&str], dir: &str) {
+    let mut args = vec![
+        "sim",
+        "record",
+        "--suite",
+        suite,
+        "--episodes-per-task",
+        "1",
+    ];
+    args.extend_from_slice(extra);
+    args.extend_from_slice(&["--out", dir]);
+    dualcot(&args);
+}
+
 fn last_json(stdout: &str) -> serde_json::Value {
     serde_json::from_str(stdout.lines().last().unwrap_or("")).expect("last line is JSON")
 }
@@ -55,16 +70,7 @@ fn recorded_demonstrations_read_back_as_a_lerobot_dataset() {
     let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sim-record");
     let _ = std::fs::remove_dir_all(&out);
     let dir = out.to_str().unwrap();
-    dualcot(&[
-        "sim",
-        "record",
-        "--suite",
-        "object",
-        "--episodes-per-task",
-        "1",
-        "--out",
-        dir,
-    ]);
+    record_one_per_task("object", &[], dir);
     let dump = out.join("frame");
     let info = last_json(&dualcot(&[
         "data",
@@ -113,18 +119,7 @@ fn first_init_records_from_later_initial_states_and_names_one_out_of_range() {
         let out = base.join(first);
         let _ = std::fs::remove_dir_all(&out);
         let dir = out.to_str().unwrap();
-        dualcot(&[
-            "sim",
-            "record",
-            "--suite",
-            "spatial",
-            "--episodes-per-task",
-            "1",
-            "--first-init",
-            first,
-            "--out",
-            dir,
-        ]);
+        record_one_per_task("spatial", &["--first-init", first], dir);
         let info = last_json(&dualcot(&[
             "data",
             "inspect",

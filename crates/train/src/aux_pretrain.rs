@@ -9,8 +9,6 @@ use models::checkpoint::{save_safetensors, write_atomic};
 use models::prompt::Tokenizer;
 use models::qwen3::{Qwen3Lm, TextConfig};
 use policy::linguistic_cot::AuxDecoder;
-#[allow(unused_imports)] // named in the docs
-use policy::linguistic_cot::LinguisticCotHead;
 use std::path::Path;
 use tch::nn::VarStore;
 use tch::{Device, Reduction, Tensor};
@@ -30,7 +28,8 @@ pub struct PretrainConfig {
 /// Trains a fresh LM of shape `cfg` on `texts`, each as `start × prefix_len, text, end`,
 /// returns it frozen, with the per-step losses. The start tokens are never targets: they stand
 /// where the policy's N prefix vectors P_lin(H_lin) will stand, at the same positions (and a
-/// fresh policy's P_lin writes them, see [`LinguisticCotHead::start_at`]), so the CoT's first
+/// fresh policy's P_lin writes them, see
+/// [`policy::linguistic_cot::LinguisticCotHead::start_at`]), so the CoT's first
 /// token (`<think>`) is learnt as a target like every other and a fresh policy's L_lin starts
 /// at this LM's CE.
 pub fn pretrain_aux_lm(
@@ -47,15 +46,16 @@ pub fn pretrain_aux_lm(
         ));
     }
     tch::manual_seed(pc.seed as i64);
+    let starts = pc.prefix_len.max(1);
     let vs = VarStore::new(device);
     let lm = Qwen3Lm::new(vs.root(), cfg)?;
     let corpus: Vec<Vec<i64>> = texts
         .iter()
         .map(|t| {
             // the policy's targets: at most `max_tokens − 1` CoT tokens, then `end`
-            let mut ids = vec![start; pc.prefix_len.max(1)];
+            let mut ids = vec![start; starts];
             ids.extend(tokenizer.encode(t)?);
-            ids.truncate(pc.prefix_len.max(1) + pc.max_tokens.saturating_sub(1));
+            ids.truncate(starts + pc.max_tokens.saturating_sub(1));
             ids.push(end);
             Ok(ids)
         })
@@ -91,7 +91,7 @@ pub fn pretrain_aux_lm(
             ids[base..base + row.len()].copy_from_slice(row);
             labels[base..base + row.len()].copy_from_slice(row);
             // the starts after the first are not targets either
-            labels[base..base + pc.prefix_len.max(1).min(row.len())].fill(-100);
+            labels[base..base + starts.min(row.len())].fill(-100);
             mask[base..base + row.len()].iter_mut().for_each(|m| *m = 1);
         }
         let shape = [b, t];

@@ -266,7 +266,8 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         policy.load_vlm(vlm_dir)?;
     }
     if let Some(aux) = &aux {
-        // where the aux LM's pretraining put its prefix (a resumed run loads P_lin over this)
+        // the start token a pretrained-here LM read CoTs after (a Qwen3 checkpoint's own turn
+        // start otherwise); a resumed run loads P_lin over this
         policy.start_linguistic_prefix_at(aux, tokenizer.token_id("<|im_start|>")?)?;
     }
 
