@@ -1,5 +1,7 @@
 //! `dualcot train` as a process: a run killed with SIGKILL and resumed repeats the losses of an
-//! uninterrupted run after the last checkpoint, and leaves no corrupt checkpoint behind.
+//! uninterrupted run after the last checkpoint, and leaves no corrupt checkpoint behind. The run
+//! keeps an EMA of its weights, so a resume that continued from the averaged weights
+//! (`policy.safetensors`) instead of the raw ones (`train_weights.safetensors`) would show.
 
 mod common;
 
@@ -24,6 +26,7 @@ fn train_cmd(dataset: &Path, out: &Path, resume: bool) -> Command {
         "output.checkpoint_every=4".into(),
         "output.log_every=1".into(),
         "output.keep=2".into(),
+        "optim.ema_decay=0.9".into(),
     ] {
         cmd.args(["--set", &set]);
     }
@@ -111,6 +114,7 @@ fn killed_and_resumed_run_matches_the_uninterrupted_one() {
         );
         for f in [
             "policy.safetensors",
+            "train_weights.safetensors",
             "optimizer.safetensors",
             "normalization.json",
             "trainer_state.json",
@@ -142,4 +146,16 @@ fn bad_config_keys_and_overrides_are_named() {
         .output()
         .unwrap();
     assert!(String::from_utf8_lossy(&out.stderr).contains("does-not-exist.toml"));
+    let out = Command::new(env!("CARGO_BIN_EXE_dualcot"))
+        .current_dir(repo())
+        .args(["train", "--config", "configs/sim_tiny.toml"])
+        .args(["--set", "optim.ema_decay=1.5"])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("optim.ema_decay must be in (0, 1), got 1.5"),
+        "{err}"
+    );
 }

@@ -1,9 +1,12 @@
 //! Training checkpoints: `<out>/checkpoints/step-NNNNNNNN/` holding the trainable policy weights
 //! (`policy.safetensors`, no teacher or aux-LM weights), `policy_config.json`,
-//! `optimizer.safetensors` (AdamW moments) and `trainer_state.json` (step, extra state). A
+//! `optimizer.safetensors` (AdamW moments) and `trainer_state.json` (step, extra state). With an
+//! EMA of the weights, `policy.safetensors` holds the average (what inference acts with) and
+//! `train_weights.safetensors` the raw iterate a resumed run continues from. A
 //! checkpoint is written into `step-N.tmp/` and renamed when complete, so a crash mid-write leaves
 //! no directory that looks finished; only the newest `keep` checkpoints are kept.
 
+use crate::ema::Ema;
 use crate::optim::AdamW;
 use crate::{Result, TrainError};
 use models::checkpoint::{read_safetensors, save_safetensors, write_atomic, Weights};
@@ -13,6 +16,8 @@ use tch::nn::VarStore;
 pub const POLICY_WEIGHTS: &str = "policy.safetensors";
 pub const POLICY_CONFIG: &str = "policy_config.json";
 pub const OPTIMIZER: &str = "optimizer.safetensors";
+/// The raw trained weights, written only when `policy.safetensors` holds their EMA.
+pub const TRAIN_WEIGHTS: &str = "train_weights.safetensors";
 pub const TRAINER_STATE: &str = "trainer_state.json";
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -48,16 +53,17 @@ impl Checkpointer {
         optimizer: &AdamW,
         state: &TrainerState,
     ) -> Result<PathBuf> {
-        self.save_with(vs, config, optimizer, state, &[])
+        self.save_with(vs, config, optimizer, None, state, &[])
     }
 
-    /// As [`Self::save`], with extra files (name, bytes) inside the checkpoint (normalization
-    /// stats, tokenizer reference).
+    /// As [`Self::save`], with the weights' EMA when one is kept and extra files (name, bytes)
+    /// inside the checkpoint (normalization stats, tokenizer reference).
     pub fn save_with(
         &self,
         vs: &VarStore,
         config: &serde_json::Value,
         optimizer: &AdamW,
+        ema: Option<&Ema>,
         state: &TrainerState,
         extra: &[(&str, &[u8])],
     ) -> Result<PathBuf> {
@@ -65,7 +71,7 @@ impl Checkpointer {
         let tmp = self.dir.join(format!("step-{:08}.tmp", state.step));
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
-        write_checkpoint_files(&tmp, vs, config, optimizer, state, extra)?;
+        write_checkpoint_files(&tmp, vs, config, optimizer, ema, state, extra)?;
         let _ = std::fs::remove_dir_all(&final_dir);
         std::fs::rename(&tmp, &final_dir).map_err(|e| TrainError::io(&final_dir, e))?;
         self.prune()?;
@@ -118,21 +124,42 @@ impl Checkpointer {
     }
 }
 
-/// Writes the files of one checkpoint into the existing directory `dir`: weights, optimizer
-/// moments, config, the `extra` files, and the trainer state last (its presence marks a
-/// complete checkpoint). Callers write into a temporary directory and rename it.
+/// Writes the files of one checkpoint into the existing directory `dir`: weights (their EMA in
+/// `policy.safetensors` when `ema` is given, the raw ones then in `train_weights.safetensors`),
+/// optimizer moments, config, the `extra` files, and the trainer state last (its presence marks
+/// a complete checkpoint). Callers write into a temporary directory and rename it.
 pub fn write_checkpoint_files(
     dir: &Path,
     vs: &VarStore,
     config: &serde_json::Value,
     optimizer: &AdamW,
+    ema: Option<&Ema>,
     state: &TrainerState,
     extra: &[(&str, &[u8])],
 ) -> Result<()> {
     let mut vars: Vec<(String, tch::Tensor)> = vs.variables().into_iter().collect();
     vars.sort_by(|a, b| a.0.cmp(&b.0));
     let named: Vec<(&str, &tch::Tensor)> = vars.iter().map(|(k, t)| (k.as_str(), t)).collect();
-    save_safetensors(&dir.join(POLICY_WEIGHTS), &named, None)?;
+    match ema {
+        Some(ema) => {
+            save_safetensors(&dir.join(TRAIN_WEIGHTS), &named, None)?;
+            let averages = ema.averages();
+            let mut acting = Vec::with_capacity(vars.len());
+            for (name, t) in &vars {
+                acting.push(match averages.get(name.as_str()) {
+                    Some(avg) => avg.f_to_kind(t.kind())?,
+                    None => t.shallow_clone(),
+                });
+            }
+            let named: Vec<(&str, &tch::Tensor)> = vars
+                .iter()
+                .zip(&acting)
+                .map(|((k, _), t)| (k.as_str(), t))
+                .collect();
+            save_safetensors(&dir.join(POLICY_WEIGHTS), &named, None)?;
+        }
+        None => save_safetensors(&dir.join(POLICY_WEIGHTS), &named, None)?,
+    }
     let opt_state = optimizer.state();
     let named: Vec<(&str, &tch::Tensor)> = opt_state.iter().map(|(k, t)| (k.as_str(), t)).collect();
     save_safetensors(&dir.join(OPTIMIZER), &named, None)?;
@@ -148,15 +175,35 @@ pub fn write_checkpoint_files(
     )?)
 }
 
-/// Restores weights, optimizer moments and trainer state from a checkpoint directory.
-pub fn restore(dir: &Path, vs: &VarStore, optimizer: &mut AdamW) -> Result<TrainerState> {
+/// Restores weights, optimizer moments and trainer state from a checkpoint directory, and the
+/// weights' EMA when `ema` is given (from a checkpoint written without one, the average
+/// restarts at the restored weights).
+pub fn restore(
+    dir: &Path,
+    vs: &VarStore,
+    optimizer: &mut AdamW,
+    ema: Option<&mut Ema>,
+) -> Result<TrainerState> {
     let state_path = dir.join(TRAINER_STATE);
     let text = std::fs::read_to_string(&state_path).map_err(|e| TrainError::io(&state_path, e))?;
     let state: TrainerState = serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
         path: state_path.clone(),
         message: e.to_string(),
     })?;
-    Weights::open(&dir.join(POLICY_WEIGHTS))?.load_into(vs, "", |_| vec![])?;
+    let raw = match dir.join(TRAIN_WEIGHTS) {
+        p if p.is_file() => p,
+        _ => dir.join(POLICY_WEIGHTS),
+    };
+    Weights::open(&raw)?.load_into(vs, "", |_| vec![])?;
+    if let Some(ema) = ema {
+        let updates = state.extra["ema_updates"].as_u64().unwrap_or(0);
+        let saved = read_safetensors(&dir.join(POLICY_WEIGHTS))?;
+        ema.load(&saved, updates)
+            .map_err(|e| TrainError::Checkpoint {
+                path: dir.join(POLICY_WEIGHTS),
+                message: e.to_string(),
+            })?;
+    }
     let moments = read_safetensors(&dir.join(OPTIMIZER))?;
     optimizer
         .load_state(&moments, state.step)

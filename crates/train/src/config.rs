@@ -160,6 +160,11 @@ pub struct OptimSection {
     /// Abort after this many skipped (NaN/Inf) steps.
     #[serde(default = "nan_abort")]
     pub max_nan_steps: u64,
+    /// Keep an exponential moving average of the trainable weights with this decay (e.g.
+    /// 0.995 ≈ the last 200 steps) and act with it: checkpoints then hold the average in
+    /// `policy.safetensors` and the raw weights in `train_weights.safetensors`. Off when absent.
+    #[serde(default)]
+    pub ema_decay: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -257,6 +262,9 @@ impl TrainConfig {
             return Err(
                 "optim.steps, optim.batch_size and optim.grad_accumulation must be positive".into(),
             );
+        }
+        if let Some(d) = o.ema_decay.filter(|d| !(*d > 0.0 && *d < 1.0)) {
+            return Err(format!("optim.ema_decay must be in (0, 1), got {d}"));
         }
         if self.data.cameras.is_empty() {
             return Err("data.cameras: at least one camera".into());

@@ -205,5 +205,5 @@ fn write_into(dir: &Path, spec: &InitSpec) -> Result<()> {
         step: 0,
         extra: serde_json::json!({"nan_steps": 0, "optimizer_step": 0}),
     };
-    write_checkpoint_files(dir, &policy.vs, &config, &opt, &state, &[])
+    write_checkpoint_files(dir, &policy.vs, &config, &opt, None, &state, &[])
 }

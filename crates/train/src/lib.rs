@@ -1,6 +1,6 @@
 //! Training DualCoT-VLA: AdamW with parameter groups and checkpointable state ([`optim`]),
-//! warmup + cosine schedule ([`schedule`]), atomic checkpoints with exact resume
-//! ([`checkpoint`]), dataset samples to policy inputs ([`batch`]), random
+//! warmup + cosine schedule ([`schedule`]), an EMA of the weights ([`ema`]), atomic checkpoints
+//! with exact resume ([`checkpoint`]), dataset samples to policy inputs ([`batch`]), random
 //! checkpoints for tests and serving ([`init`]), JSONL metrics ([`metrics`]) and
 //! their PNG plots ([`plots`]), the teacher-feature cache ([`teacher_cache`]) and the step itself
 //! ([`step`]). Inspection: the depth probe on H_vis ([`probe`]), decoded-CoT scoring
@@ -12,6 +12,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod cot_match;
 pub mod da3;
+pub mod ema;
 pub mod error;
 pub mod explain;
 pub mod frames;

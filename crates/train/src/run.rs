@@ -7,6 +7,7 @@ use crate::aux_pretrain::{pretrain_aux_lm, save_aux_lm, PretrainConfig};
 use crate::batch::{BatchBuilder, TeacherInput};
 use crate::checkpoint::{restore, Checkpointer, TrainerState};
 use crate::config::{TeacherSection, TrainConfig};
+use crate::ema::Ema;
 use crate::metrics::MetricsLog;
 use crate::optim::{AdamW, AdamWConfig, GroupConfig};
 use crate::schedule::Schedule;
@@ -311,7 +312,9 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         eps: 1e-8,
         groups: vec![group(o.lr_vlm), group(o.lr_cot), group(o.lr_head)],
     };
-    let mut opt = AdamW::new(policy_parameters(&policy), opt_cfg)?;
+    let params = policy_parameters(&policy);
+    let mut ema = o.ema_decay.map(|d| Ema::new(&params, d)).transpose()?;
+    let mut opt = AdamW::new(params, opt_cfg)?;
     let schedule = Schedule {
         warmup_steps: o.warmup_steps,
         total_steps: o.steps,
@@ -326,7 +329,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     let mut nan_steps = 0u64;
     if resume {
         if let Some(dir) = checkpointer.latest()? {
-            let state = restore(&dir, &policy.vs, &mut opt)?;
+            let state = restore(&dir, &policy.vs, &mut opt, ema.as_mut())?;
             step = state.step;
             nan_steps = state.extra["nan_steps"].as_u64().unwrap_or(0);
             opt.step = state.extra["optimizer_step"].as_u64().unwrap_or(step);
@@ -386,16 +389,24 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     let mut last_loss = f64::NAN;
     let mut last_ckpt = checkpointer.latest()?.unwrap_or_default();
     let mut pending: Vec<(Vec<policy::Observation>, policy::Targets)> = Vec::new();
-    let save =
-        |policy: &DualCotPolicy, opt: &AdamW, step: u64, nan_steps: u64| -> Result<PathBuf> {
-            let state = TrainerState {
-                step,
-                extra: serde_json::json!({"nan_steps": nan_steps, "optimizer_step": opt.step}),
-            };
-            let mut extra: Vec<(&str, &[u8])> = vec![(NORMALIZATION_FILE, &norm_bytes)];
-            extra.extend(carried.iter().map(|(n, b)| (*n, b.as_slice())));
-            checkpointer.save_with(&policy.vs, &config_json, opt, &state, &extra)
+    let save = |policy: &DualCotPolicy,
+                opt: &AdamW,
+                ema: Option<&Ema>,
+                step: u64,
+                nan_steps: u64|
+     -> Result<PathBuf> {
+        let state = TrainerState {
+            step,
+            extra: serde_json::json!({
+                "nan_steps": nan_steps,
+                "optimizer_step": opt.step,
+                "ema_updates": ema.map_or(0, |e| e.updates),
+            }),
         };
+        let mut extra: Vec<(&str, &[u8])> = vec![(NORMALIZATION_FILE, &norm_bytes)];
+        extra.extend(carried.iter().map(|(n, b)| (*n, b.as_slice())));
+        checkpointer.save_with(&policy.vs, &config_json, opt, ema, &state, &extra)
+    };
     let mut error: Option<TrainError> = None;
     let mut last_step = Instant::now();
     // main-thread time turning samples into tensors (images, tokens, teacher features)
@@ -454,6 +465,12 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                 }
             } else {
                 last_loss = report.loss;
+                if let Some(e) = ema.as_mut() {
+                    if let Err(err) = e.update() {
+                        error = Some(err);
+                        return Ok(Flow::Stop);
+                    }
+                }
             }
             // wall time since the previous step ended: loading, batching and the step itself
             let step_seconds = last_step.elapsed().as_secs_f64().max(1e-9);
@@ -484,7 +501,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                 ));
             }
             if step.is_multiple_of(cfg.output.checkpoint_every) || step == o.steps {
-                match save(&policy, &opt, step, nan_steps) {
+                match save(&policy, &opt, ema.as_ref(), step, nan_steps) {
                     Ok(dir) => last_ckpt = dir,
                     Err(e) => {
                         error = Some(e);

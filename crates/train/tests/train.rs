@@ -12,7 +12,8 @@ use policy::{DualCotPolicy, ImageInput, Observation, PolicyConfig, Targets};
 use std::path::PathBuf;
 use tch::nn::OptimizerConfig;
 use tch::{Device, Kind, Tensor};
-use train::checkpoint::{restore, Checkpointer, TrainerState};
+use train::checkpoint::{restore, Checkpointer, TrainerState, POLICY_WEIGHTS, TRAIN_WEIGHTS};
+use train::ema::Ema;
 use train::optim::{AdamW, AdamWConfig, GroupConfig};
 use train::schedule::Schedule;
 use train::step::{policy_parameters, train_step, StepConfig};
@@ -265,7 +266,13 @@ fn resumed_run_equals_uninterrupted_run() {
     // ... and resumed into a policy built from a different seed: everything comes from disk
     let c = setup(99);
     let mut opt_c = optimizer(&c.policy);
-    let state = restore(&ckpt.latest().unwrap().unwrap(), &c.policy.vs, &mut opt_c).unwrap();
+    let state = restore(
+        &ckpt.latest().unwrap().unwrap(),
+        &c.policy.vs,
+        &mut opt_c,
+        None,
+    )
+    .unwrap();
     assert_eq!(state.step, 3);
     let rest = run(&c, &mut opt_c, state.step..6);
     println!("uninterrupted {full:?}\nresumed tail  {rest:?}");
@@ -274,6 +281,113 @@ fn resumed_run_equals_uninterrupted_run() {
         full[3..],
         "the resumed run must repeat the uninterrupted losses exactly"
     );
+}
+
+/// Steps `range` as [`run`] does, folding every step into `ema`.
+fn run_with_ema(
+    s: &Setup,
+    opt: &mut AdamW,
+    ema: &mut Ema,
+    steps: std::ops::Range<u64>,
+) -> Vec<f64> {
+    steps
+        .map(|k| {
+            let loss = run(s, opt, k..k + 1)[0];
+            ema.update().unwrap();
+            loss
+        })
+        .collect()
+}
+
+fn averages(ema: &Ema) -> Vec<(String, Tensor)> {
+    let mut v: Vec<(String, Tensor)> = ema
+        .averages()
+        .into_iter()
+        .map(|(k, t)| (k.to_string(), t.copy()))
+        .collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+#[test]
+fn ema_follows_its_recursion_and_resumes_exactly() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let out = scratch("ema");
+    let ckpt = Checkpointer::new(&out, 2);
+    let decay = 0.6;
+    // uninterrupted: 6 steps, the average of one parameter recomputed by hand alongside
+    let a = setup(4);
+    let mut opt_a = optimizer(&a.policy);
+    let params = policy_parameters(&a.policy);
+    let mut ema_a = Ema::new(&params, decay).unwrap();
+    let (name, live) = params
+        .iter()
+        .find(|(n, _, _)| n.starts_with("action_head."))
+        .map(|(n, t, _)| (n.clone(), t.shallow_clone()))
+        .unwrap();
+    let mut expected = live.detach().copy();
+    let mut full = Vec::new();
+    for k in 0..6u64 {
+        let d = ema_a.current_decay();
+        assert_eq!(d, decay.min((1.0 + k as f64) / (10.0 + k as f64)));
+        full.extend(run_with_ema(&a, &mut opt_a, &mut ema_a, k..k + 1));
+        expected = &expected * d + live.detach() * (1.0 - d);
+    }
+    let avg = ema_a.averages()[name.as_str()].copy();
+    let err = (&avg - &expected).abs().max().double_value(&[]);
+    assert!(err < 1e-6, "{name}: EMA off its recursion by {err}");
+    assert!(
+        (&avg - live.detach()).abs().max().double_value(&[]) > 1e-4,
+        "the average must lag the live weights"
+    );
+
+    // interrupted after 3 steps with the EMA in the checkpoint ...
+    let b = setup(4);
+    let mut opt_b = optimizer(&b.policy);
+    let mut ema_b = Ema::new(&policy_parameters(&b.policy), decay).unwrap();
+    assert_eq!(run_with_ema(&b, &mut opt_b, &mut ema_b, 0..3), full[..3]);
+    let config = serde_json::to_value(&b.policy.config).unwrap();
+    let dir = ckpt
+        .save_with(
+            &b.policy.vs,
+            &config,
+            &opt_b,
+            Some(&ema_b),
+            &TrainerState {
+                step: 3,
+                extra: serde_json::json!({"ema_updates": ema_b.updates}),
+            },
+            &[],
+        )
+        .unwrap();
+    // policy.safetensors holds the average (what inference loads), train_weights the iterate
+    let acting = models::checkpoint::read_safetensors(&dir.join(POLICY_WEIGHTS)).unwrap();
+    let raw = models::checkpoint::read_safetensors(&dir.join(TRAIN_WEIGHTS)).unwrap();
+    let b_avg = ema_b.averages()[name.as_str()].copy();
+    assert!(acting[&name].equal(&b_avg));
+    assert!(raw[&name].equal(&b.policy.vs.variables()[&name]));
+    assert!(!raw[&name].equal(&b_avg));
+    drop(b);
+    // ... resumed into a policy from another seed: weights, moments and average from disk
+    let c = setup(98);
+    let mut opt_c = optimizer(&c.policy);
+    let mut ema_c = Ema::new(&policy_parameters(&c.policy), decay).unwrap();
+    let state = restore(&dir, &c.policy.vs, &mut opt_c, Some(&mut ema_c)).unwrap();
+    assert_eq!((state.step, ema_c.updates), (3, 3));
+    let rest = run_with_ema(&c, &mut opt_c, &mut ema_c, 3..6);
+    assert_eq!(
+        rest,
+        full[3..],
+        "resumed losses must repeat the uninterrupted ones"
+    );
+    for ((ka, ta), (kc, tc)) in averages(&ema_a).iter().zip(&averages(&ema_c)) {
+        assert_eq!(ka, kc);
+        assert!(
+            ta.equal(tc),
+            "{ka}: resumed EMA differs from the uninterrupted one"
+        );
+    }
+    assert!(Ema::new(&policy_parameters(&c.policy), 1.0).is_err());
 }
 
 #[test]

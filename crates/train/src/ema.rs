@@ -1,0 +1,90 @@
+//! An exponential moving average (EMA) of the trainable weights, the weights a flow-matching
+//! policy acts with (Diffusion Policy, openpi): the raw iterate of a high learning rate jitters
+//! from step to step, and the average of the last few hundred steps acts more precisely.
+//!
+//! θ̄ ← d·θ̄ + (1 − d)·θ after every optimizer step, with d = min(decay, (1 + n) / (10 + n)) after
+//! n updates, so the first steps (when θ moves fastest) are not averaged over a long window.
+
+use crate::{Result, TrainError};
+use std::collections::HashMap;
+use tch::{Kind, Tensor};
+
+pub struct Ema {
+    decay: f64,
+    /// (name, live parameter, its average), sorted by name.
+    params: Vec<(String, Tensor, Tensor)>,
+    /// Updates made.
+    pub updates: u64,
+}
+
+impl Ema {
+    /// Starts the average at the current values of `params` (name, tensor); `decay` in (0, 1).
+    /// Parameters that do not require grad (frozen) are left out: they never change.
+    pub fn new(params: &[(String, Tensor, usize)], decay: f64) -> Result<Self> {
+        if !(decay > 0.0 && decay < 1.0) {
+            return Err(TrainError::Input(format!(
+                "optim.ema_decay must be in (0, 1), got {decay}"
+            )));
+        }
+        let mut out = Vec::new();
+        for (name, t, _) in params {
+            if t.requires_grad() {
+                let avg = t.detach().f_to_kind(Kind::Float)?.copy();
+                out.push((name.clone(), t.shallow_clone(), avg));
+            }
+        }
+        out.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(Self {
+            decay,
+            params: out,
+            updates: 0,
+        })
+    }
+
+    /// The decay the next update uses.
+    pub fn current_decay(&self) -> f64 {
+        let n = self.updates as f64;
+        self.decay.min((1.0 + n) / (10.0 + n))
+    }
+
+    /// Folds the live parameters into the average.
+    pub fn update(&mut self) -> Result<()> {
+        let _guard = tch::no_grad_guard();
+        let d = self.current_decay();
+        for (_, live, avg) in &mut self.params {
+            let live = live.f_to_kind(Kind::Float)?;
+            let _ = avg.f_mul_scalar_(d)?;
+            let _ = avg.f_add_(&live.f_mul_scalar(1.0 - d)?)?;
+        }
+        self.updates += 1;
+        Ok(())
+    }
+
+    /// The averaged tensor of each tracked parameter, by name.
+    pub fn averages(&self) -> HashMap<&str, &Tensor> {
+        self.params
+            .iter()
+            .map(|(name, _, avg)| (name.as_str(), avg))
+            .collect()
+    }
+
+    /// Replaces the averages with saved ones (a resumed run); every tracked parameter must be
+    /// present with its shape.
+    pub fn load(&mut self, saved: &HashMap<String, Tensor>, updates: u64) -> Result<()> {
+        for (name, _, avg) in &mut self.params {
+            let t = saved
+                .get(name.as_str())
+                .ok_or_else(|| TrainError::Input(format!("the EMA weights have no `{name}`")))?;
+            if t.size() != avg.size() {
+                return Err(TrainError::Input(format!(
+                    "EMA weight `{name}` has shape {:?}, the parameter has {:?}",
+                    t.size(),
+                    avg.size()
+                )));
+            }
+            *avg = t.f_to_kind(Kind::Float)?.f_to_device(avg.device())?;
+        }
+        self.updates = updates;
+        Ok(())
+    }
+}
