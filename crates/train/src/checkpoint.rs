@@ -143,18 +143,19 @@ pub fn write_checkpoint_files(
     match ema {
         Some(ema) => {
             save_safetensors(&dir.join(TRAIN_WEIGHTS), &named, None)?;
+            // the averaged weights in place of the trained ones (frozen ones as they are)
             let averages = ema.averages();
-            let mut acting = Vec::with_capacity(vars.len());
-            for (name, t) in &vars {
-                acting.push(match averages.get(name.as_str()) {
-                    Some(avg) => avg.f_to_kind(t.kind())?,
-                    None => t.shallow_clone(),
-                });
-            }
-            let named: Vec<(&str, &tch::Tensor)> = vars
+            let acting = vars
+                .iter()
+                .map(|(name, t)| match averages.get(name.as_str()) {
+                    Some(avg) => avg.f_to_kind(t.kind()),
+                    None => Ok(t.shallow_clone()),
+                })
+                .collect::<std::result::Result<Vec<_>, _>>()?;
+            let named: Vec<(&str, &tch::Tensor)> = named
                 .iter()
                 .zip(&acting)
-                .map(|((k, _), t)| (k.as_str(), t))
+                .map(|((k, _), t)| (*k, t))
                 .collect();
             save_safetensors(&dir.join(POLICY_WEIGHTS), &named, None)?;
         }

@@ -5,6 +5,7 @@
 //! θ̄ ← d·θ̄ + (1 − d)·θ after every optimizer step, with d = min(decay, (1 + n) / (10 + n)) after
 //! n updates, so the first steps (when θ moves fastest) are not averaged over a long window.
 
+use crate::optim::saved_like;
 use crate::{Result, TrainError};
 use std::collections::HashMap;
 use tch::{Kind, Tensor};
@@ -52,9 +53,8 @@ impl Ema {
         let _guard = tch::no_grad_guard();
         let d = self.current_decay();
         for (_, live, avg) in &mut self.params {
-            let live = live.f_to_kind(Kind::Float)?;
-            let _ = avg.f_mul_scalar_(d)?;
-            let _ = avg.f_add_(&live.f_mul_scalar(1.0 - d)?)?;
+            // avg + (1 − d)(live − avg) = d·avg + (1 − d)·live
+            let _ = avg.f_lerp_(&live.f_to_kind(Kind::Float)?, 1.0 - d)?;
         }
         self.updates += 1;
         Ok(())
@@ -72,17 +72,7 @@ impl Ema {
     /// present with its shape.
     pub fn load(&mut self, saved: &HashMap<String, Tensor>, updates: u64) -> Result<()> {
         for (name, _, avg) in &mut self.params {
-            let t = saved
-                .get(name.as_str())
-                .ok_or_else(|| TrainError::Input(format!("the EMA weights have no `{name}`")))?;
-            if t.size() != avg.size() {
-                return Err(TrainError::Input(format!(
-                    "EMA weight `{name}` has shape {:?}, the parameter has {:?}",
-                    t.size(),
-                    avg.size()
-                )));
-            }
-            *avg = t.f_to_kind(Kind::Float)?.f_to_device(avg.device())?;
+            *avg = saved_like(saved, name, avg, "the EMA of the weights")?;
         }
         self.updates = updates;
         Ok(())

@@ -215,21 +215,36 @@ impl AdamW {
     pub fn load_state(&mut self, state: &HashMap<String, Tensor>, step: u64) -> Result<()> {
         for p in &mut self.params {
             for (prefix, slot) in [("m", &mut p.m), ("v", &mut p.v)] {
-                let key = format!("{prefix}.{}", p.name);
-                let t = state
-                    .get(&key)
-                    .ok_or_else(|| TrainError::Input(format!("optimizer state has no `{key}`")))?;
-                if t.size() != slot.size() {
-                    return Err(TrainError::Input(format!(
-                        "optimizer state `{key}` has shape {:?}, the parameter has {:?}",
-                        t.size(),
-                        slot.size()
-                    )));
-                }
-                *slot = t.f_to_kind(Kind::Float)?.f_to_device(slot.device())?;
+                *slot = saved_like(
+                    state,
+                    &format!("{prefix}.{}", p.name),
+                    slot,
+                    "optimizer state",
+                )?;
             }
         }
         self.step = step;
         Ok(())
     }
+}
+
+/// `saved[key]` as an f32 tensor on `like`'s device, checked to have `like`'s shape; errors name
+/// `what` (the file's role) and the key.
+pub fn saved_like(
+    saved: &HashMap<String, Tensor>,
+    key: &str,
+    like: &Tensor,
+    what: &str,
+) -> Result<Tensor> {
+    let t = saved
+        .get(key)
+        .ok_or_else(|| TrainError::Input(format!("{what} has no `{key}`")))?;
+    if t.size() != like.size() {
+        return Err(TrainError::Input(format!(
+            "{what} `{key}` has shape {:?}, the parameter has {:?}",
+            t.size(),
+            like.size()
+        )));
+    }
+    Ok(t.f_to_kind(Kind::Float)?.f_to_device(like.device())?)
 }
