@@ -1,6 +1,7 @@
 //! Closed-loop evaluation of a [`Policy`] over suites, with chunked execution and a replan
 //! interval as LIBERO clients do. Success is the task predicate on the simulator state.
 
+use crate::grasps::{GraspLog, GraspSummary};
 use crate::policy::{Observation, Policy};
 use crate::render::{Renderer, RgbImage, View};
 use crate::task::{Suite, INIT_STATES};
@@ -44,6 +45,9 @@ pub struct EpisodeResult {
     pub init_index: usize,
     pub success: bool,
     pub steps: usize,
+    /// Every closing of the gripper (absent in reports written before it was recorded).
+    #[serde(default)]
+    pub grasps: GraspLog,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -65,6 +69,8 @@ pub struct SuiteResult {
     pub success_rate: f32,
     pub mean_steps: f32,
     pub max_steps: usize,
+    #[serde(default)]
+    pub grasps: GraspSummary,
 }
 
 /// Agent-view frames of one rollout, for the report's strip.
@@ -132,9 +138,34 @@ impl EvalReport {
             );
         }
         s += &format!(
-            "\n**Overall (mean over suites): {:.1}%**\n",
-            100.0 * self.overall
+            "\n**Overall (mean over suites): {:.1}%**\n\n## Gripper closings\n\n{}",
+            100.0 * self.overall,
+            self.grasp_table()
         );
+        s
+    }
+
+    /// Per suite, what the gripper's closings achieved (markdown): how often, the fraction
+    /// that then held the current sub-task's object / another / nothing, and the median
+    /// fingertip offset from that object (horizontal to its centre, height above its top).
+    pub fn grasp_table(&self) -> String {
+        let mut s = String::from(
+            "| suite | closings / episode | held target | held other | held nothing | median xy to target (cm) | median above its top (cm) |\n|---|---:|---:|---:|---:|---:|---:|\n",
+        );
+        let cm = |v: Option<f32>| v.map_or("–".to_string(), |m| format!("{:.1}", 100.0 * m));
+        for r in &self.suites {
+            let g = &r.grasps;
+            s += &format!(
+                "| {} | {:.1} | {:.0}% | {:.0}% | {:.0}% | {} | {} |\n",
+                r.suite,
+                g.closes_per_episode,
+                100.0 * g.held_target,
+                100.0 * g.held_other,
+                100.0 * g.held_nothing,
+                cm(g.median_target_distance_m),
+                cm(g.median_above_target_top_m)
+            );
+        }
         s
     }
 
@@ -196,7 +227,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
                     && task.index * cfg.rollouts_per_suite.max(1) / tasks.len().max(1) >= kept;
                 let probe = !keep && !kept_fail && probes < 20 && cfg.rollouts_per_suite > 0;
                 probes += probe as usize;
-                let (success, steps, frames) =
+                let (success, steps, frames, grasps) =
                     run_episode(policy, task, init, max_steps, cfg, keep || probe)?;
                 if keep || (probe && !success) {
                     kept += keep as usize;
@@ -218,6 +249,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
                     init_index: init,
                     success,
                     steps,
+                    grasps,
                 });
             }
             let n = cfg.episodes_per_task;
@@ -236,6 +268,12 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
             .iter()
             .map(|t| t.mean_steps * t.episodes as f32)
             .sum();
+        let grasps = GraspSummary::of(
+            episodes
+                .iter()
+                .filter(|e| e.suite == suite)
+                .map(|e| &e.grasps),
+        );
         suites.push(SuiteResult {
             suite,
             tasks: task_results,
@@ -244,6 +282,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
             success_rate: s as f32 / n.max(1) as f32,
             mean_steps: steps / n.max(1) as f32,
             max_steps,
+            grasps,
         });
     }
     let overall = suites.iter().map(|s| s.success_rate).sum::<f32>() / suites.len() as f32;
@@ -265,10 +304,11 @@ fn run_episode(
     max_steps: usize,
     cfg: &EvalConfig,
     keep_frames: bool,
-) -> Result<(bool, usize, Vec<RgbImage>), SimError> {
+) -> Result<(bool, usize, Vec<RgbImage>, GraspLog), SimError> {
     let mut world = task.initial_state(init)?;
     policy.reset(&task.instruction)?;
     let mut frames = Vec::new();
+    let mut grasps = GraspLog::default();
     let every = (max_steps / 12).max(1);
     let mut success = task.success(&world);
     while !success && world.steps < max_steps {
@@ -300,7 +340,12 @@ fn run_episode(
             if keep_frames && world.steps % every == 0 {
                 frames.push(cfg.renderer.render(&world, View::Agent).0);
             }
+            // a copy only while open: a closing is what the grasp log records
+            let before = (!world.gripper.closed).then(|| world.clone());
             world.step(a)?;
+            if let Some(before) = &before {
+                grasps.observe(task, before, &world);
+            }
             success = task.success(&world);
             if success || world.steps >= max_steps {
                 break;
@@ -310,5 +355,5 @@ fn run_episode(
     if keep_frames {
         frames.push(cfg.renderer.render(&world, View::Agent).0);
     }
-    Ok((success, world.steps, frames))
+    Ok((success, world.steps, frames, grasps))
 }
