@@ -340,11 +340,10 @@ fn run_episode(
             if keep_frames && world.steps % every == 0 {
                 frames.push(cfg.renderer.render(&world, View::Agent).0);
             }
-            // a copy only while open: a closing is what the grasp log records
-            let before = (!world.gripper.closed).then(|| world.clone());
+            let (was_open, subtask) = (!world.gripper.closed, task.current_subtask(&world));
             world.step(a)?;
-            if let Some(before) = &before {
-                grasps.observe(task, before, &world);
+            if was_open && world.gripper.closed {
+                grasps.record_closing(task, subtask, &world);
             }
             success = task.success(&world);
             if success || world.steps >= max_steps {

@@ -7,45 +7,53 @@ use crate::task::Task;
 use crate::world::World;
 use serde::{Deserialize, Serialize};
 
-/// One episode's gripper closings.
+/// What a closing gripper then held.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Held {
+    /// The object the current sub-task needs.
+    Target,
+    Other,
+    Nothing,
+}
+
+/// One closing of the gripper, against the current sub-task's object.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+pub struct Closing {
+    pub held: Held,
+    /// Horizontal distance (m) from the fingertip to the object's centre.
+    pub xy_to_target_m: f32,
+    /// Fingertip height above the object's top (m; negative = below it).
+    pub above_target_top_m: f32,
+}
+
+/// One episode's gripper closings, in order.
 #[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct GraspLog {
-    /// Times the gripper went from open to closed.
-    pub closes: usize,
-    /// Closings after which the gripper held the current sub-task's object ...
-    pub held_target: usize,
-    /// ... another object (the rest held nothing).
-    pub held_other: usize,
-    /// At each closing: horizontal distance (m) from the fingertip to the centre of the current
-    /// sub-task's object.
-    pub target_distance_m: Vec<f32>,
-    /// At each closing: fingertip height above that object's top (m; negative = below it).
-    pub above_target_top_m: Vec<f32>,
+    pub closings: Vec<Closing>,
 }
 
 impl GraspLog {
-    /// Record the step `before` → `after` if it closed the gripper. Closings with every
-    /// sub-task done (nothing left to grasp) are not counted.
-    pub fn observe(&mut self, task: &Task, before: &World, after: &World) {
-        if before.gripper.closed || !after.gripper.closed {
-            return;
-        }
-        let Some(k) = task.current_subtask(before) else {
+    /// Record a closing of the gripper in the step that led to `after`. `subtask` is the
+    /// current sub-task before that step (a grasp can undo an earlier sub-task, so it is not
+    /// read off `after`); closings with every sub-task done are not counted.
+    pub fn record_closing(&mut self, task: &Task, subtask: Option<usize>, after: &World) {
+        let Some(obj) = subtask.map(|k| task.goals[k].obj) else {
             return;
         };
-        let Some(target) = before.objects.get(task.goals[k].obj) else {
+        let Some(target) = after.objects.get(obj) else {
             return;
         };
         let p = after.gripper.pos;
-        self.closes += 1;
-        match after.held {
-            Some(h) if h == task.goals[k].obj => self.held_target += 1,
-            Some(_) => self.held_other += 1,
-            None => {}
-        }
-        let distance = (p[0] - target.pos[0]).hypot(p[1] - target.pos[1]);
-        self.target_distance_m.push(distance);
-        self.above_target_top_m.push(p[2] - target.top());
+        self.closings.push(Closing {
+            held: match after.held {
+                Some(h) if h == obj => Held::Target,
+                Some(_) => Held::Other,
+                None => Held::Nothing,
+            },
+            xy_to_target_m: (p[0] - target.pos[0]).hypot(p[1] - target.pos[1]),
+            above_target_top_m: p[2] - target.top(),
+        });
     }
 }
 
@@ -64,28 +72,22 @@ pub struct GraspSummary {
 
 impl GraspSummary {
     pub fn of<'a>(logs: impl IntoIterator<Item = &'a GraspLog>) -> Self {
-        let (mut episodes, mut closes, mut target, mut other) = (0, 0, 0, 0);
-        let (mut distances, mut heights) = (Vec::new(), Vec::new());
+        let mut episodes = 0;
+        let mut all: Vec<Closing> = Vec::new();
         for log in logs {
             episodes += 1;
-            closes += log.closes;
-            target += log.held_target;
-            other += log.held_other;
-            distances.extend_from_slice(&log.target_distance_m);
-            heights.extend_from_slice(&log.above_target_top_m);
+            all.extend_from_slice(&log.closings);
         }
-        let fraction = |n: usize| n as f32 / closes.max(1) as f32;
+        let fraction = |held: Held| {
+            all.iter().filter(|c| c.held == held).count() as f32 / all.len().max(1) as f32
+        };
         Self {
-            closes_per_episode: closes as f32 / episodes.max(1) as f32,
-            held_target: fraction(target),
-            held_other: fraction(other),
-            held_nothing: if closes == 0 {
-                0.0
-            } else {
-                fraction(closes - target - other)
-            },
-            median_target_distance_m: median(distances),
-            median_above_target_top_m: median(heights),
+            closes_per_episode: all.len() as f32 / (episodes as f32).max(1.0),
+            held_target: fraction(Held::Target),
+            held_other: fraction(Held::Other),
+            held_nothing: fraction(Held::Nothing),
+            median_target_distance_m: median(all.iter().map(|c| c.xy_to_target_m).collect()),
+            median_above_target_top_m: median(all.iter().map(|c| c.above_target_top_m).collect()),
         }
     }
 }

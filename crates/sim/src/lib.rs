@@ -21,7 +21,7 @@ pub mod world;
 pub use episode::{record_episode, Episode, Frame, RecordOptions};
 pub use eval::{evaluate, EpisodeResult, EvalConfig, EvalReport, SuiteResult, TaskResult};
 pub use expert::Expert;
-pub use grasps::{GraspLog, GraspSummary};
+pub use grasps::{Closing, GraspLog, GraspSummary, Held};
 pub use policy::{make_policy, ExpertPolicy, NoopPolicy, Observation, Policy, RandomPolicy};
 pub use render::{DepthImage, Renderer, RgbImage, View, Views};
 pub use report::write_report;

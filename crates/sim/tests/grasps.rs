@@ -1,7 +1,7 @@
 //! The grasp log reads the expert's closings as one clean grasp of the right object per pick,
 //! and a random policy's as mostly empty-handed and far from the target.
 
-use sim::{evaluate, EvalConfig, ExpertPolicy, RandomPolicy, Suite};
+use sim::{evaluate, EvalConfig, ExpertPolicy, Held, RandomPolicy, Suite};
 
 fn cfg(suites: Vec<Suite>, episodes: usize) -> EvalConfig {
     EvalConfig {
@@ -19,9 +19,12 @@ fn expert_closes_once_per_pick_on_the_target() {
     for e in &r.episodes {
         let picks = sim::task::Suite::tasks(e.suite)[e.task_index].goals.len();
         assert!(e.success);
-        assert_eq!(e.grasps.closes, picks, "{:?}", e);
-        assert_eq!(e.grasps.held_target, picks, "{:?}", e);
-        assert_eq!(e.grasps.target_distance_m.len(), picks);
+        assert_eq!(e.grasps.closings.len(), picks, "{:?}", e);
+        assert!(
+            e.grasps.closings.iter().all(|c| c.held == Held::Target),
+            "{:?}",
+            e
+        );
     }
     let object = &r.suites[0].grasps;
     assert_eq!(object.closes_per_episode, 1.0);
