@@ -157,6 +157,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             let report = sim::evaluate(p.as_mut(), &cfg)?;
             print!("{}", report.table());
             print!("\ngripper closings:\n{}", report.grasp_table());
+            print!("\nagreement with the expert:\n{}", report.agreement_table());
             if let Some(dir) = out {
                 let files = sim::write_report(&report, &dir)
                     .with_context(|| format!("writing the report into {}", dir.display()))?;

@@ -1,6 +1,8 @@
 //! Closed-loop evaluation of a [`Policy`] over suites, with chunked execution and a replan
 //! interval as LIBERO clients do. Success is the task predicate on the simulator state.
 
+use crate::agreement::{AgreementLog, AgreementSummary};
+use crate::expert::Expert;
 use crate::grasps::{GraspLog, GraspSummary};
 use crate::policy::{Observation, Policy};
 use crate::render::{Renderer, RgbImage, View};
@@ -48,6 +50,9 @@ pub struct EpisodeResult {
     /// Every closing of the gripper (absent in reports written before it was recorded).
     #[serde(default)]
     pub grasps: GraspLog,
+    /// Every executed action against the expert's for the same state (absent in older reports).
+    #[serde(default)]
+    pub agreement: AgreementLog,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -71,6 +76,8 @@ pub struct SuiteResult {
     pub max_steps: usize,
     #[serde(default)]
     pub grasps: GraspSummary,
+    #[serde(default)]
+    pub agreement: AgreementSummary,
 }
 
 /// Agent-view frames of one rollout, for the report's strip.
@@ -138,9 +145,10 @@ impl EvalReport {
             );
         }
         s += &format!(
-            "\n**Overall (mean over suites): {:.1}%**\n\n## Gripper closings\n\n{}",
+            "\n**Overall (mean over suites): {:.1}%**\n\n## Gripper closings\n\n{}\n## Agreement with the expert\n\n{}",
             100.0 * self.overall,
-            self.grasp_table()
+            self.grasp_table(),
+            self.agreement_table()
         );
         s
     }
@@ -164,6 +172,27 @@ impl EvalReport {
                 100.0 * g.held_nothing,
                 cm(g.median_target_distance_m),
                 cm(g.median_above_target_top_m)
+            );
+        }
+        s
+    }
+
+    /// Per suite, how the executed actions compare with the scripted expert's for the same
+    /// states (markdown): the median angle between the horizontal moves, the fraction of moves
+    /// within 30° of the expert's, and how often the gripper command had the expert's sign.
+    pub fn agreement_table(&self) -> String {
+        let mut s = String::from(
+            "| suite | median xy angle (°) | moves within 30° | gripper agrees |\n|---|---:|---:|---:|\n",
+        );
+        for r in &self.suites {
+            let a = &r.agreement;
+            s += &format!(
+                "| {} | {} | {:.0}% | {:.0}% |\n",
+                r.suite,
+                a.median_xy_angle_deg
+                    .map_or("–".to_string(), |m| format!("{m:.1}")),
+                100.0 * a.xy_within_30deg,
+                100.0 * a.gripper_agreement
             );
         }
         s
@@ -227,8 +256,13 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
                     && task.index * cfg.rollouts_per_suite.max(1) / tasks.len().max(1) >= kept;
                 let probe = !keep && !kept_fail && probes < 20 && cfg.rollouts_per_suite > 0;
                 probes += probe as usize;
-                let (success, steps, frames, grasps) =
-                    run_episode(policy, task, init, max_steps, cfg, keep || probe)?;
+                let EpisodeRun {
+                    success,
+                    steps,
+                    frames,
+                    grasps,
+                    agreement,
+                } = run_episode(policy, task, init, max_steps, cfg, keep || probe)?;
                 if keep || (probe && !success) {
                     kept += keep as usize;
                     kept_fail |= !success;
@@ -250,6 +284,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
                     success,
                     steps,
                     grasps,
+                    agreement,
                 });
             }
             let n = cfg.episodes_per_task;
@@ -268,12 +303,9 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
             .iter()
             .map(|t| t.mean_steps * t.episodes as f32)
             .sum();
-        let grasps = GraspSummary::of(
-            episodes
-                .iter()
-                .filter(|e| e.suite == suite)
-                .map(|e| &e.grasps),
-        );
+        let of_suite = || episodes.iter().filter(|e| e.suite == suite);
+        let grasps = GraspSummary::of(of_suite().map(|e| &e.grasps));
+        let agreement = AgreementSummary::of(of_suite().map(|e| &e.agreement));
         suites.push(SuiteResult {
             suite,
             tasks: task_results,
@@ -283,6 +315,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
             mean_steps: steps / n.max(1) as f32,
             max_steps,
             grasps,
+            agreement,
         });
     }
     let overall = suites.iter().map(|s| s.success_rate).sum::<f32>() / suites.len() as f32;
@@ -297,6 +330,15 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
     })
 }
 
+/// What one closed-loop episode produced.
+struct EpisodeRun {
+    success: bool,
+    steps: usize,
+    frames: Vec<RgbImage>,
+    grasps: GraspLog,
+    agreement: AgreementLog,
+}
+
 fn run_episode(
     policy: &mut dyn Policy,
     task: &crate::task::Task,
@@ -304,8 +346,11 @@ fn run_episode(
     max_steps: usize,
     cfg: &EvalConfig,
     keep_frames: bool,
-) -> Result<(bool, usize, Vec<RgbImage>, GraspLog), SimError> {
+) -> Result<EpisodeRun, SimError> {
     let mut world = task.initial_state(init)?;
+    // noise-free, so a pure function of the state: the label of every state the policy reaches
+    let mut expert = Expert::new(task.clone(), 0.0, 0);
+    let mut agreement = AgreementLog::default();
     policy.reset(&task.instruction)?;
     let mut frames = Vec::new();
     let mut grasps = GraspLog::default();
@@ -341,6 +386,7 @@ fn run_episode(
                 frames.push(cfg.renderer.render(&world, View::Agent).0);
             }
             let (was_open, subtask) = (!world.gripper.closed, task.current_subtask(&world));
+            agreement.record(a, &expert.act(&world).0);
             world.step(a)?;
             if was_open && world.gripper.closed {
                 grasps.record_closing(task, subtask, &world);
@@ -354,5 +400,11 @@ fn run_episode(
     if keep_frames {
         frames.push(cfg.renderer.render(&world, View::Agent).0);
     }
-    Ok((success, world.steps, frames, grasps))
+    Ok(EpisodeRun {
+        success,
+        steps: world.steps,
+        frames,
+        grasps,
+        agreement,
+    })
 }

@@ -25,6 +25,12 @@ pub struct Closing {
     pub xy_to_target_m: f32,
     /// Fingertip height above the object's top (m; negative = below it).
     pub above_target_top_m: f32,
+    /// Where it happened: the fingertip's and the object's table xy (m), so closings can be
+    /// mapped per task (absent in reports written before they were recorded).
+    #[serde(default)]
+    pub gripper_xy: [f32; 2],
+    #[serde(default)]
+    pub target_xy: [f32; 2],
 }
 
 /// One episode's gripper closings, in order.
@@ -53,6 +59,8 @@ impl GraspLog {
             },
             xy_to_target_m: (p[0] - target.pos[0]).hypot(p[1] - target.pos[1]),
             above_target_top_m: p[2] - target.top(),
+            gripper_xy: [p[0], p[1]],
+            target_xy: [target.pos[0], target.pos[1]],
         });
     }
 }
@@ -92,7 +100,8 @@ impl GraspSummary {
     }
 }
 
-fn median(mut v: Vec<f32>) -> Option<f32> {
+/// The median of `v` (None when empty).
+pub(crate) fn median(mut v: Vec<f32>) -> Option<f32> {
     if v.is_empty() {
         return None;
     }

@@ -6,6 +6,7 @@
 //!
 //! Success is always decided by [`task::Task::success`] on the simulator's state.
 
+pub mod agreement;
 pub mod bench;
 pub mod episode;
 pub mod eval;
@@ -18,6 +19,7 @@ pub mod rng;
 pub mod task;
 pub mod world;
 
+pub use agreement::{AgreementLog, AgreementSummary};
 pub use episode::{record_episode, Episode, Frame, RecordOptions};
 pub use eval::{evaluate, EpisodeResult, EvalConfig, EvalReport, SuiteResult, TaskResult};
 pub use expert::Expert;

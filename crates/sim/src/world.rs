@@ -288,14 +288,19 @@ impl World {
         }
     }
 
-    /// Finger opening, metres: open width, the held object's width, or 0 when closed empty.
+    /// Finger opening, metres: open width, what the fingers pinch of the held object (a
+    /// block's width, a container's wall, since containers are grasped by the rim), or 0 when
+    /// closed empty. A held bowl must not read as an open gripper in the proprio state.
     pub fn gripper_width(&self) -> f32 {
         match (self.gripper.closed, self.held) {
             (false, _) => GRIPPER_OPEN_WIDTH,
-            (true, Some(i)) => self
-                .objects
-                .get(i)
-                .map_or(0.0, |o| (2.0 * o.half).min(GRIPPER_OPEN_WIDTH)),
+            (true, Some(i)) => self.objects.get(i).map_or(0.0, |o| {
+                if o.kind.is_container() {
+                    WALL
+                } else {
+                    (2.0 * o.half).min(GRIPPER_OPEN_WIDTH)
+                }
+            }),
             (true, None) => 0.0,
         }
     }

@@ -1,5 +1,6 @@
 //! The grasp log reads the expert's closings as one clean grasp of the right object per pick,
-//! and a random policy's as mostly empty-handed and far from the target.
+//! and a random policy's as mostly empty-handed and far from the target; the agreement with
+//! the expert is total for the expert and chance-level for a random policy.
 
 use sim::{evaluate, EvalConfig, ExpertPolicy, Held, RandomPolicy, Suite};
 
@@ -25,6 +26,18 @@ fn expert_closes_once_per_pick_on_the_target() {
             "{:?}",
             e
         );
+        // where: the first pick's object has not moved yet, and the offset is the xy distance
+        let task = &sim::task::Suite::tasks(e.suite)[e.task_index];
+        let start = task.initial_state(e.init_index).unwrap();
+        let first = &e.grasps.closings[0];
+        let at = start.objects[task.goals[0].obj].pos;
+        assert!(
+            (first.target_xy[0] - at[0]).abs() < 1e-6 && (first.target_xy[1] - at[1]).abs() < 1e-6
+        );
+        for c in &e.grasps.closings {
+            let d = (c.gripper_xy[0] - c.target_xy[0]).hypot(c.gripper_xy[1] - c.target_xy[1]);
+            assert!((d - c.xy_to_target_m).abs() < 1e-6, "{c:?}");
+        }
     }
     let object = &r.suites[0].grasps;
     assert_eq!(object.closes_per_episode, 1.0);
@@ -45,6 +58,20 @@ fn expert_closes_once_per_pick_on_the_target() {
         markdown.contains("| object | 1.0 | 100% | 0% | 0% |"),
         "{markdown}"
     );
+    for s in &r.suites {
+        let a = &s.agreement;
+        assert_eq!(
+            (a.gripper_agreement, a.xy_within_30deg),
+            (1.0, 1.0),
+            "{a:?}"
+        );
+        assert!(a.median_xy_angle_deg.unwrap() < 1e-2, "{a:?}");
+    }
+    assert!(
+        markdown.contains("## Agreement with the expert")
+            && markdown.contains("| object | 0.0 | 100% | 100% |"),
+        "{markdown}"
+    );
 }
 
 #[test]
@@ -57,4 +84,8 @@ fn random_policy_closes_far_from_the_target() {
     assert!(g.held_target < 0.2, "{g:?}");
     assert!((g.held_target + g.held_other + g.held_nothing - 1.0).abs() < 1e-6);
     assert!(g.median_target_distance_m.unwrap() > 0.03, "{g:?}");
+    let a = &r.suites[0].agreement;
+    let angle = a.median_xy_angle_deg.unwrap();
+    assert!((60.0..120.0).contains(&angle), "{a:?}");
+    assert!((0.3..0.7).contains(&a.gripper_agreement), "{a:?}");
 }

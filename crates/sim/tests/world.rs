@@ -93,6 +93,18 @@ fn grasp_lifts_block_and_empty_close_does_not() {
 }
 
 #[test]
+fn a_held_bowl_does_not_read_as_an_open_gripper() {
+    let mut w = scene();
+    let open = w.proprio()[6];
+    pick(&mut w, 2);
+    assert_eq!(w.held, Some(2));
+    // pinched by the rim: the fingers are a wall's thickness apart, not the bowl's width
+    let s = w.proprio();
+    assert!((s[6] - s[7] - sim::world::WALL).abs() < 1e-6, "{s:?}");
+    assert!(open - s[6] > 0.03, "open {open}, holding the bowl {}", s[6]);
+}
+
+#[test]
 fn plates_and_boxes_are_not_graspable() {
     let mut w = scene();
     go(&mut w, [0.0, 0.18, 0.2], -1.0);

@@ -51,6 +51,14 @@ pub struct ModelSection {
     /// Aux-LM pretraining steps when `aux_lm = "pretrain:..."`.
     #[serde(default = "pretrain_steps")]
     pub aux_pretrain_steps: u64,
+    /// Weights of the loss terms, λ_vis·L_vis + λ_lin·L_lin + λ_act·L_act (the paper's 0.1,
+    /// 0.1, 1.0 when omitted).
+    #[serde(default = "tenth")]
+    pub lambda_vis: f64,
+    #[serde(default = "tenth")]
+    pub lambda_lin: f64,
+    #[serde(default = "unit")]
+    pub lambda_act: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -206,6 +214,12 @@ fn ten() -> u64 {
 fn hundred() -> u64 {
     100
 }
+fn tenth() -> f64 {
+    0.1
+}
+fn unit() -> f64 {
+    1.0
+}
 fn pretrain_steps() -> u64 {
     300
 }
@@ -273,6 +287,18 @@ impl TrainConfig {
         {
             return Err("model.teacher: the visual CoT needs a teacher".into());
         }
+        let m = &self.model;
+        for (name, w) in [
+            ("lambda_vis", m.lambda_vis),
+            ("lambda_lin", m.lambda_lin),
+            ("lambda_act", m.lambda_act),
+        ] {
+            if !(w.is_finite() && w >= 0.0) {
+                return Err(format!(
+                    "model.{name} must be a finite weight >= 0, got {w}"
+                ));
+            }
+        }
         if self.output.checkpoint_every == 0 || self.output.log_every == 0 {
             return Err("output.checkpoint_every and output.log_every must be positive".into());
         }
@@ -300,4 +326,34 @@ fn set_path(
             .or_insert_with(|| toml::Value::Table(Default::default()));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::TrainConfig;
+
+    const TINY: &str = include_str!("../../../configs/sim_tiny.toml");
+
+    fn with(sets: &[&str]) -> Result<TrainConfig, String> {
+        let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+        TrainConfig::parse(TINY, &sets)
+    }
+
+    #[test]
+    fn loss_weights_default_to_the_papers_and_can_be_set() {
+        let m = with(&[]).unwrap().model;
+        assert_eq!((m.lambda_vis, m.lambda_lin, m.lambda_act), (0.1, 0.1, 1.0));
+        let m = with(&["model.lambda_lin=1.5", "model.lambda_act=2"])
+            .unwrap()
+            .model;
+        assert_eq!((m.lambda_vis, m.lambda_lin, m.lambda_act), (0.1, 1.5, 2.0));
+    }
+
+    #[test]
+    fn bad_loss_weights_and_unknown_keys_are_named() {
+        let err = with(&["model.lambda_vis=-0.5"]).unwrap_err();
+        assert!(err.contains("model.lambda_vis"), "{err}");
+        let err = with(&["model.lambda_foo=1"]).unwrap_err();
+        assert!(err.contains("lambda_foo"), "{err}");
+    }
 }
