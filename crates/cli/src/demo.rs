@@ -23,7 +23,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 64)]
     pub resolution: u32,
     /// Training steps per variant.
-    #[arg(long, default_value_t = 2500)]
+    #[arg(long, default_value_t = 2400)]
     pub steps: u64,
     /// Evaluation episodes per task.
     #[arg(long, default_value_t = 5)]
