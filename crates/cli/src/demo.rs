@@ -34,6 +34,16 @@ pub struct DemoArgs {
     /// Overrides every suite's episode step budget (short smoke runs).
     #[arg(long)]
     pub eval_max_steps: Option<usize>,
+    /// Recording: noise on the executed translation (`sim record --noise`; its default when
+    /// omitted).
+    #[arg(long)]
+    pub noise: Option<f32>,
+    /// Recording: noise on the executed yaw (`sim record --yaw-noise`; its default when omitted).
+    #[arg(long)]
+    pub yaw_noise: Option<f32>,
+    /// Recording: per-step drift probability (`sim record --drift`; its default when omitted).
+    #[arg(long)]
+    pub drift: Option<f32>,
     /// Seed of training (initialisation, batches, noise) and of the evaluation episodes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -130,14 +140,10 @@ impl Rates {
     }
 }
 
-/// A recorded dataset is reused only when it was recorded at the requested resolution.
-fn dataset_matches(demos: &Path, resolution: u32) -> bool {
-    let Ok(ds) = data::dataset::LeRobotDataset::open(demos) else {
-        return false;
-    };
-    ds.info
-        .feature(&ds.root, "observation.images.image")
-        .is_ok_and(|f| f.shape.first() == Some(&i64::from(resolution)))
+/// A recorded dataset is reused only when this simulator recorded it with the same options and
+/// it still opens as a dataset.
+fn dataset_matches(demos: &Path, record: &crate::sim_record::RecordArgs) -> bool {
+    record.recorded_in(demos) && data::dataset::LeRobotDataset::open(demos).is_ok()
 }
 
 pub fn run(args: &DemoArgs) -> Result<()> {
@@ -166,7 +172,16 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     };
 
     let demos = args.out.join("demos");
-    if dataset_matches(&demos, args.resolution) {
+    let defaults =
+        crate::sim_record::RecordArgs::new(&demos, "all", args.episodes_per_task, args.resolution);
+    let record = crate::sim_record::RecordArgs {
+        seed: args.seed,
+        noise: args.noise.unwrap_or(defaults.noise),
+        yaw_noise: args.yaw_noise.unwrap_or(defaults.yaw_noise),
+        drift: args.drift.unwrap_or(defaults.drift),
+        ..defaults
+    };
+    if dataset_matches(&demos, &record) {
         next(format!("reusing the demonstrations in {}", demos.display()));
     } else {
         let _ = std::fs::remove_dir_all(&demos);
@@ -174,15 +189,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             "recording {} expert demonstrations per task at {}×{} px",
             args.episodes_per_task, args.resolution, args.resolution
         ));
-        crate::sim_record::run(&crate::sim_record::RecordArgs {
-            seed: args.seed,
-            ..crate::sim_record::RecordArgs::new(
-                &demos,
-                "all",
-                args.episodes_per_task,
-                args.resolution,
-            )
-        })?;
+        crate::sim_record::run(&record)?;
     }
 
     // Episode e of the evaluation starts from initial state (seed + e) mod 50; the

@@ -31,10 +31,18 @@ pub struct RecordArgs {
     /// demonstrations; the recorded action is the expert's clean one (DART).
     #[arg(long, default_value_t = 0.05)]
     pub noise: f32,
+    /// Std of the noise added to the executed yaw action, so every phase shows a turned
+    /// gripper and the label that turns it back (the episodes start turned by up to 0.2 rad).
+    #[arg(long, default_value_t = 0.5)]
+    pub yaw_noise: f32,
     /// Per-step probability that the executed gripper command is inverted for 3 steps (a
     /// missed grasp or a drop the expert then recovers from); labels stay the expert's.
     #[arg(long, default_value_t = 0.02)]
     pub gripper_glitch: f32,
+    /// Per-step probability that the executed horizontal move goes in one random direction for
+    /// 5 steps instead of the expert's (4.5 cm off its path), labels staying the expert's.
+    #[arg(long, default_value_t = 0.03)]
+    pub drift: f32,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// First initial state of each task: episodes start from states F..F+E (e.g. a held-out
@@ -60,11 +68,46 @@ impl RecordArgs {
             out: out.to_owned(),
             resolution,
             noise: 0.05,
+            yaw_noise: 0.5,
             gripper_glitch: 0.02,
+            drift: 0.03,
             seed: 0,
             first_init: 0,
             video: false,
         }
+    }
+}
+
+/// How a dataset was recorded (the options and [`sim::SIM_VERSION`]), next to its LeRobot
+/// metadata, so a reuse can check the dataset is what it would record now.
+pub const RECORDING_INFO: &str = "meta/recording.json";
+
+impl RecordArgs {
+    /// The content of [`RECORDING_INFO`] for a recording with these options.
+    pub fn recording_info(&self) -> serde_json::Value {
+        // 0.05 as written, not as the f64 nearest the f32 (0.05000000074505806)
+        let short = |x: f32| x.to_string().parse::<f64>().unwrap_or(f64::from(x));
+        serde_json::json!({
+            "sim_version": sim::SIM_VERSION,
+            "suite": self.suite,
+            "episodes_per_task": self.episodes_per_task,
+            "resolution": self.resolution,
+            "noise": short(self.noise),
+            "yaw_noise": short(self.yaw_noise),
+            "gripper_glitch": short(self.gripper_glitch),
+            "drift": short(self.drift),
+            "seed": self.seed,
+            "first_init": self.first_init,
+            "video": self.video,
+        })
+    }
+
+    /// Whether `dir` holds a recording made with exactly these options by this simulator.
+    pub fn recorded_in(&self, dir: &std::path::Path) -> bool {
+        std::fs::read(dir.join(RECORDING_INFO))
+            .ok()
+            .and_then(|bytes| serde_json::from_slice::<serde_json::Value>(&bytes).ok())
+            .is_some_and(|info| info == self.recording_info())
     }
 }
 
@@ -124,7 +167,9 @@ pub fn run(args: &RecordArgs) -> Result<()> {
             height: args.resolution,
         },
         noise: args.noise,
+        yaw_noise: args.yaw_noise,
         gripper_glitch: args.gripper_glitch,
+        drift: args.drift,
         seed: args.seed,
         max_steps: None,
     };
@@ -158,6 +203,12 @@ pub fn run(args: &RecordArgs) -> Result<()> {
     }
     bar.finish_and_clear();
     let info = writer.finish()?;
+    let info_path = args.out.join(RECORDING_INFO);
+    std::fs::write(
+        &info_path,
+        serde_json::to_string_pretty(&args.recording_info())?,
+    )
+    .with_context(|| format!("writing {}", info_path.display()))?;
     println!(
         "{}: {} episodes, {frames_total} frames, {} tasks ({failed} expert episodes did not succeed)",
         args.out.display(),
@@ -196,4 +247,48 @@ fn packed_depth(depth: &DepthImage) -> Result<image::RgbImage> {
     }
     image::RgbImage::from_raw(depth.width, depth.height, bytes)
         .context("depth image has the wrong size")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_recording_is_recognised_only_with_the_same_options() {
+        let dir = std::env::temp_dir().join(format!("dualcot-recinfo-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let args = RecordArgs::new(&dir, "all", 20, 64);
+        assert!(!args.recorded_in(&dir), "nothing recorded yet");
+        std::fs::create_dir_all(dir.join("meta")).unwrap();
+        let info = serde_json::to_string(&args.recording_info()).unwrap();
+        std::fs::write(dir.join(RECORDING_INFO), &info).unwrap();
+        assert!(args.recorded_in(&dir));
+        for other in [
+            RecordArgs {
+                yaw_noise: 0.0,
+                ..RecordArgs::new(&dir, "all", 20, 64)
+            },
+            RecordArgs {
+                drift: 0.0,
+                ..RecordArgs::new(&dir, "all", 20, 64)
+            },
+            RecordArgs::new(&dir, "all", 20, 96),
+            RecordArgs::new(&dir, "object", 20, 64),
+            RecordArgs {
+                seed: 1,
+                ..RecordArgs::new(&dir, "all", 20, 64)
+            },
+        ] {
+            assert!(!other.recorded_in(&dir), "{}", other.recording_info());
+        }
+        // a recording by another simulator version is not this one's
+        let older = info.replace(
+            &format!("\"sim_version\":{}", sim::SIM_VERSION),
+            "\"sim_version\":0",
+        );
+        assert_ne!(older, info);
+        std::fs::write(dir.join(RECORDING_INFO), older).unwrap();
+        assert!(!args.recorded_in(&dir));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

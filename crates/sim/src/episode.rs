@@ -43,10 +43,23 @@ pub struct RecordOptions {
     /// diverse demos. The recorded action stays the expert's clean one (DART, Laskey et al.
     /// 2017): the data visits states off the expert's path, labelled with how to get back.
     pub noise: f32,
+    /// Std of Gaussian noise added to the executed yaw action (0 = clean). Every episode
+    /// starts turned (±0.2 rad) and the expert turns back to 0 within two steps, so without
+    /// this only the first frames show a turned gripper and the label that corrects it: a
+    /// policy that leaves a few degrees uncorrected then sees a proprio and a wrist view the
+    /// data has only at an episode's start, for the whole episode (it kept acting as at the
+    /// start: the agreement table's median xy angle was 119° on `spatial`, 42° with the
+    /// initial yaw zeroed). At 0.5 the recorded yaw spreads ~3° around 0 in every phase.
+    pub yaw_noise: f32,
     /// Per-step probability of a gripper glitch: the executed gripper command is inverted for
     /// [`GLITCH_STEPS`] steps (an early close that misses, or a drop), while the labels stay the
     /// expert's, so the data shows how to recover from both. 0 = none.
     pub gripper_glitch: f32,
+    /// Per-step probability of a drift: for [`DRIFT_STEPS`] steps the executed horizontal move
+    /// is [`DRIFT_PUSH`] of the largest step in one random direction instead of the expert's
+    /// (4.5 cm off its path, the size of a learned policy's misses; i.i.d. noise is corrected
+    /// every step, so it only ever shows millimetres), labels the expert's. 0 = none.
+    pub drift: f32,
     pub seed: u64,
     /// Defaults to the suite's step budget.
     pub max_steps: Option<usize>,
@@ -57,7 +70,9 @@ impl Default for RecordOptions {
         Self {
             renderer: Renderer::default(),
             noise: 0.0,
+            yaw_noise: 0.0,
             gripper_glitch: 0.0,
+            drift: 0.0,
             seed: 0,
             max_steps: None,
         }
@@ -66,6 +81,10 @@ impl Default for RecordOptions {
 
 /// Length of one gripper glitch, in steps.
 pub const GLITCH_STEPS: usize = 3;
+
+/// Length of one drift, in steps, and its push as a fraction of the largest step.
+pub const DRIFT_STEPS: usize = 5;
+pub const DRIFT_PUSH: f32 = 0.6;
 
 /// Roll the expert out from initial state `init_index` of a task and record every frame.
 /// The episode ends at success (the frame whose action achieved it is the last) or at the
@@ -83,6 +102,7 @@ pub fn record_episode(
     let mut expert = Expert::new(task.clone(), 0.0, seed);
     let mut rng = Rng::new(seed ^ 0xDA27_0000_0000_0001);
     let mut glitch_left = 0;
+    let (mut drift_left, mut drift_dir) = (0, [0.0f32; 2]);
     let mut frames = Vec::new();
     let mut success = task.success(&world);
     while !success && frames.len() < max_steps {
@@ -95,12 +115,29 @@ pub fn record_episode(
                 *a = (*a + opts.noise * rng.normal()).clamp(-1.0, 1.0);
             }
         }
+        if opts.yaw_noise > 0.0 {
+            executed[5] = (executed[5] + opts.yaw_noise * rng.normal()).clamp(-1.0, 1.0);
+        }
         if glitch_left == 0 && opts.gripper_glitch > 0.0 && rng.f32() < opts.gripper_glitch {
             glitch_left = GLITCH_STEPS;
         }
         if glitch_left > 0 {
             glitch_left -= 1;
             executed[6] = -action[6];
+        }
+        if opts.drift > 0.0 {
+            if drift_left == 0 && rng.f32() < opts.drift {
+                drift_left = DRIFT_STEPS;
+                let angle = rng.range(0.0, std::f32::consts::TAU);
+                drift_dir = [angle.cos(), angle.sin()];
+            }
+            if drift_left > 0 {
+                drift_left -= 1;
+                // replaced, not added: the expert's full correction would cancel a push
+                for (a, d) in executed.iter_mut().zip(drift_dir) {
+                    *a = DRIFT_PUSH * d;
+                }
+            }
         }
         world.step(&executed)?;
         frames.push(Frame {

@@ -7,6 +7,7 @@ use crate::grasps::{GraspLog, GraspSummary};
 use crate::policy::{Observation, Policy};
 use crate::render::{Renderer, RgbImage, View};
 use crate::task::{Suite, INIT_STATES};
+use crate::world::World;
 use crate::SimError;
 use serde::{Deserialize, Serialize};
 
@@ -53,6 +54,19 @@ pub struct EpisodeResult {
     /// Every executed action against the expert's for the same state (absent in older reports).
     #[serde(default)]
     pub agreement: AgreementLog,
+    /// Sub-tasks completed: the most leading goals of the task that held at once (all of them
+    /// on success; absent in older reports). `long` tasks have 2–3, the others 1.
+    #[serde(default)]
+    pub subtasks_done: usize,
+    #[serde(default)]
+    pub subtasks: usize,
+}
+
+impl EpisodeResult {
+    /// Fraction of the task's sub-tasks completed (0 when unknown).
+    pub fn subtask_fraction(&self) -> f32 {
+        self.subtasks_done as f32 / self.subtasks.max(1) as f32
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -63,6 +77,9 @@ pub struct TaskResult {
     pub successes: usize,
     pub success_rate: f32,
     pub mean_steps: f32,
+    /// Mean fraction of the sub-tasks completed per episode (partial credit on `long`).
+    #[serde(default)]
+    pub subtasks_done: f32,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -74,6 +91,9 @@ pub struct SuiteResult {
     pub success_rate: f32,
     pub mean_steps: f32,
     pub max_steps: usize,
+    /// Mean fraction of the sub-tasks completed per episode.
+    #[serde(default)]
+    pub subtasks_done: f32,
     #[serde(default)]
     pub grasps: GraspSummary,
     #[serde(default)]
@@ -120,26 +140,28 @@ impl EvalReport {
     /// A markdown table: one row per task, a summary row per suite, and the overall rate.
     pub fn markdown(&self) -> String {
         let mut s = format!(
-            "# Evaluation: policy `{}` (seed {}, replan {})\n\n| suite | task | instruction | success | episodes | mean steps |\n|---|---|---|---|---|---|\n",
+            "# Evaluation: policy `{}` (seed {}, replan {})\n\n| suite | task | instruction | success | sub-tasks done | episodes | mean steps |\n|---|---|---|---|---|---|---|\n",
             self.policy, self.seed, self.replan
         );
         for r in &self.suites {
             for t in &r.tasks {
                 s += &format!(
-                    "| {} | {} | {} | {:.1}% | {} | {:.1} |\n",
+                    "| {} | {} | {} | {:.1}% | {:.1}% | {} | {:.1} |\n",
                     r.suite,
                     t.task_index,
                     t.instruction,
                     100.0 * t.success_rate,
+                    100.0 * t.subtasks_done,
                     t.episodes,
                     t.mean_steps
                 );
             }
             s += &format!(
-                "| **{}** | all | (max {} steps) | **{:.1}%** | {} | {:.1} |\n",
+                "| **{}** | all | (max {} steps) | **{:.1}%** | {:.1}% | {} | {:.1} |\n",
                 r.suite,
                 r.max_steps,
                 100.0 * r.success_rate,
+                100.0 * r.subtasks_done,
                 r.episodes,
                 r.mean_steps
             );
@@ -201,14 +223,15 @@ impl EvalReport {
     /// A plain-text table for the terminal.
     pub fn table(&self) -> String {
         let mut s = format!(
-            "{:<8} {:>9} {:>9} {:>11}\n",
-            "suite", "success", "episodes", "mean steps"
+            "{:<8} {:>9} {:>10} {:>9} {:>11}\n",
+            "suite", "success", "sub-tasks", "episodes", "mean steps"
         );
         for r in &self.suites {
             s += &format!(
-                "{:<8} {:>8.1}% {:>9} {:>11.1}\n",
+                "{:<8} {:>8.1}% {:>9.1}% {:>9} {:>11.1}\n",
                 r.suite.name(),
                 100.0 * r.success_rate,
+                100.0 * r.subtasks_done,
                 r.episodes,
                 r.mean_steps
             );
@@ -248,6 +271,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
         for task in &tasks {
             let mut succ = 0;
             let mut steps_sum = 0usize;
+            let mut subtask_sum = 0.0f32;
             for e in 0..cfg.episodes_per_task {
                 let init = (cfg.seed as usize % INIT_STATES + e) % INIT_STATES;
                 // keep the first episode of evenly spread tasks
@@ -262,6 +286,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
                     frames,
                     grasps,
                     agreement,
+                    subtasks_done,
                 } = run_episode(policy, task, init, max_steps, cfg, keep || probe)?;
                 if keep || (probe && !success) {
                     kept += keep as usize;
@@ -285,7 +310,10 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
                     steps,
                     grasps,
                     agreement,
+                    subtasks_done,
+                    subtasks: task.goals.len(),
                 });
+                subtask_sum += episodes.last().map_or(0.0, EpisodeResult::subtask_fraction);
             }
             let n = cfg.episodes_per_task;
             task_results.push(TaskResult {
@@ -295,6 +323,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
                 successes: succ,
                 success_rate: succ as f32 / n as f32,
                 mean_steps: steps_sum as f32 / n as f32,
+                subtasks_done: subtask_sum / n as f32,
             });
         }
         let n: usize = task_results.iter().map(|t| t.episodes).sum();
@@ -314,6 +343,8 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
             success_rate: s as f32 / n.max(1) as f32,
             mean_steps: steps / n.max(1) as f32,
             max_steps,
+            subtasks_done: of_suite().map(EpisodeResult::subtask_fraction).sum::<f32>()
+                / n.max(1) as f32,
             grasps,
             agreement,
         });
@@ -337,6 +368,13 @@ struct EpisodeRun {
     frames: Vec<RgbImage>,
     grasps: GraspLog,
     agreement: AgreementLog,
+    /// The most leading sub-tasks that held at once.
+    subtasks_done: usize,
+}
+
+/// Leading goals of `task` that hold in `world` (all of them when it is solved).
+fn leading_goals_done(task: &crate::task::Task, world: &World) -> usize {
+    task.current_subtask(world).unwrap_or(task.goals.len())
 }
 
 fn run_episode(
@@ -356,6 +394,7 @@ fn run_episode(
     let mut grasps = GraspLog::default();
     let every = (max_steps / 12).max(1);
     let mut success = task.success(&world);
+    let mut subtasks_done = leading_goals_done(task, &world);
     while !success && world.steps < max_steps {
         let mut obs = Observation {
             instruction: task.instruction.clone(),
@@ -392,6 +431,7 @@ fn run_episode(
                 grasps.record_closing(task, subtask, &world);
             }
             success = task.success(&world);
+            subtasks_done = subtasks_done.max(leading_goals_done(task, &world));
             if success || world.steps >= max_steps {
                 break;
             }
@@ -406,5 +446,6 @@ fn run_episode(
         frames,
         grasps,
         agreement,
+        subtasks_done,
     })
 }

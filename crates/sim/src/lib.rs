@@ -6,6 +6,11 @@
 //!
 //! Success is always decided by [`task::Task::success`] on the simulator's state.
 
+/// Version of what a recording of this simulator contains (world, renderer, expert,
+/// perturbations). Recordings carry it, so `dualcot demo` does not reuse demonstrations an
+/// older simulator recorded; bump it with any change that alters recorded frames or labels.
+pub const SIM_VERSION: u32 = 2;
+
 pub mod agreement;
 pub mod bench;
 pub mod episode;

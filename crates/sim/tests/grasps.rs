@@ -2,7 +2,10 @@
 //! and a random policy's as mostly empty-handed and far from the target; the agreement with
 //! the expert is total for the expert and chance-level for a random policy.
 
-use sim::{evaluate, EvalConfig, ExpertPolicy, Held, RandomPolicy, Suite};
+use sim::world::Action;
+use sim::{
+    evaluate, EvalConfig, ExpertPolicy, Held, Observation, Policy, RandomPolicy, SimError, Suite,
+};
 
 fn cfg(suites: Vec<Suite>, episodes: usize) -> EvalConfig {
     EvalConfig {
@@ -53,6 +56,10 @@ fn expert_closes_once_per_pick_on_the_target() {
         (-0.001..=0.005).contains(&h),
         "median height above the top {h}"
     );
+    for e in &r.episodes {
+        assert_eq!((e.subtasks_done, e.subtask_fraction()), (e.subtasks, 1.0));
+    }
+    assert!(r.suites.iter().all(|s| s.subtasks_done == 1.0));
     let markdown = r.markdown();
     assert!(
         markdown.contains("| object | 1.0 | 100% | 0% | 0% |"),
@@ -88,4 +95,61 @@ fn random_policy_closes_far_from_the_target() {
     let angle = a.median_xy_angle_deg.unwrap();
     assert!((60.0..120.0).contains(&angle), "{a:?}");
     assert!((0.3..0.7).contains(&a.gripper_agreement), "{a:?}");
+}
+
+/// The expert until the task's first sub-task holds, then still (gripper as last commanded).
+struct FirstSubtaskOnly {
+    expert: ExpertPolicy,
+    task: Option<sim::task::Task>,
+    grip: f32,
+}
+
+impl Policy for FirstSubtaskOnly {
+    fn name(&self) -> &str {
+        "first-subtask-only"
+    }
+    fn reset(&mut self, instruction: &str) -> Result<(), SimError> {
+        self.task = sim::task::find_task(instruction);
+        self.expert.reset(instruction)
+    }
+    fn act(&mut self, obs: &Observation) -> Result<Vec<Action>, SimError> {
+        let task = self.task.as_ref().expect("reset first");
+        if task.current_subtask(&obs.world) != Some(0) {
+            return Ok(vec![[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, self.grip]]);
+        }
+        let chunk = self.expert.act(obs)?;
+        self.grip = chunk[0][6];
+        Ok(chunk)
+    }
+    fn needs_images(&self) -> bool {
+        false
+    }
+}
+
+#[test]
+fn sub_tasks_done_credit_a_long_task_half_done() {
+    let mut p = FirstSubtaskOnly {
+        expert: ExpertPolicy::new(0.0, 1),
+        task: None,
+        grip: -1.0,
+    };
+    let r = evaluate(&mut p, &cfg(vec![Suite::Long], 1)).unwrap();
+    for e in &r.episodes {
+        assert!(!e.success);
+        assert_eq!(e.subtasks_done, 1, "{e:?}");
+        assert!(e.subtasks >= 2);
+    }
+    let long = &r.suites[0];
+    assert_eq!(long.success_rate, 0.0);
+    // five tasks of two sub-tasks and one of three: (5 / 2 + 1 / 3) / 6
+    let want = (5.0 / 2.0 + 1.0 / 3.0) / 6.0;
+    assert!(
+        (long.subtasks_done - want).abs() < 1e-6,
+        "{}",
+        long.subtasks_done
+    );
+    assert!(r.markdown().contains(&format!(
+        "| **long** | all | (max 360 steps) | **0.0%** | {:.1}% |",
+        100.0 * want
+    )));
 }

@@ -368,3 +368,88 @@ fn perturbed_recordings_keep_clean_labels_and_show_recoveries() {
     let clean = record_episode(Suite::Object, 0, 0, &RecordOptions::default()).unwrap();
     assert!(clean.frames.iter().all(|f| !f.cot.contains("grasp missed")));
 }
+
+/// Yaw from the proprio's axis-angle (a gripper pointing down turned by yaw: (pi cos(yaw/2),
+/// pi sin(yaw/2), 0)).
+fn yaw_of(state: &[f32; 8]) -> f32 {
+    2.0 * (state[4] / std::f32::consts::PI).clamp(-1.0, 1.0).asin()
+}
+
+#[test]
+fn yaw_noise_shows_turned_grippers_in_every_phase_with_the_correcting_label() {
+    let late_turned = |opts: &RecordOptions| {
+        let ep = record_episode(Suite::Spatial, 0, 0, opts).unwrap();
+        assert!(ep.success, "the expert still succeeds");
+        for f in &ep.frames {
+            // the label turns the gripper back to 0 (at most 0.1 rad per step)
+            let want = (-yaw_of(&f.state) / sim::world::MAX_DELTA_YAW).clamp(-1.0, 1.0);
+            assert!(
+                (f.action[5] - want).abs() < 1e-3,
+                "{} vs {want}",
+                f.action[5]
+            );
+        }
+        let late = &ep.frames[5..];
+        late.iter()
+            .filter(|f| yaw_of(&f.state).abs() > 0.01)
+            .count() as f32
+            / late.len() as f32
+    };
+    let clean = late_turned(&RecordOptions::default());
+    assert_eq!(
+        clean, 0.0,
+        "without yaw noise the yaw is 0 after the first steps"
+    );
+    let noisy = late_turned(&RecordOptions {
+        yaw_noise: 0.5,
+        seed: 4,
+        ..RecordOptions::default()
+    });
+    // yaw ~ N(0, 0.05 rad): |yaw| > 0.01 rad in ~84 % of frames
+    assert!(noisy > 0.6, "turned in {noisy} of the later frames");
+}
+
+/// Largest gap, over 5-step windows, between where the gripper went horizontally and where
+/// the recorded labels pointed (metres).
+fn largest_gap_from_labels(ep: &sim::Episode) -> f32 {
+    let f = &ep.frames;
+    (0..f.len().saturating_sub(5))
+        .map(|i| {
+            let mut gap = [0.0f32; 2];
+            for (k, g) in gap.iter_mut().enumerate() {
+                let went = f[i + 5].state[k] - f[i].state[k];
+                let told: f32 = f[i..i + 5].iter().map(|x| x.action[k]).sum();
+                *g = went - told * sim::world::MAX_DELTA_POS;
+            }
+            gap[0].hypot(gap[1])
+        })
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn drifts_take_the_gripper_centimetres_off_and_the_labels_bring_it_back() {
+    let clean = record_episode(Suite::Object, 1, 0, &RecordOptions::default()).unwrap();
+    assert!(
+        largest_gap_from_labels(&clean) < 1e-3,
+        "unperturbed, the gripper goes where the labels say"
+    );
+    let mut drifted = 0;
+    for seed in 0..6 {
+        let opts = RecordOptions {
+            drift: 0.05,
+            seed,
+            ..RecordOptions::default()
+        };
+        let ep = record_episode(Suite::Object, 1, 0, &opts).unwrap();
+        assert!(
+            ep.success,
+            "seed {seed}: the expert recovers from the drifts"
+        );
+        // a drift starts on 5 % of steps: some of these ~50-step episodes have none
+        drifted += usize::from(largest_gap_from_labels(&ep) > 0.03);
+    }
+    assert!(
+        drifted >= 3,
+        "{drifted} of 6 episodes went 3 cm off the labels"
+    );
+}

@@ -51,14 +51,29 @@ pub struct ModelSection {
     /// Aux-LM pretraining steps when `aux_lm = "pretrain:..."`.
     #[serde(default = "pretrain_steps")]
     pub aux_pretrain_steps: u64,
-    /// Weights of the loss terms, λ_vis·L_vis + λ_lin·L_lin + λ_act·L_act (the paper's 0.1,
-    /// 0.1, 1.0 when omitted).
-    #[serde(default = "tenth")]
-    pub lambda_vis: f64,
-    #[serde(default = "tenth")]
-    pub lambda_lin: f64,
-    #[serde(default = "unit")]
-    pub lambda_act: f64,
+    /// Weights of the loss terms, λ_vis·L_vis + λ_lin·L_lin + λ_act·L_act; an omitted one
+    /// keeps the policy's default (the paper's 0.1, 0.1, 1.0).
+    #[serde(default)]
+    pub lambda_vis: Option<f64>,
+    #[serde(default)]
+    pub lambda_lin: Option<f64>,
+    #[serde(default)]
+    pub lambda_act: Option<f64>,
+}
+
+impl ModelSection {
+    /// Sets the loss weights this section names on the policy's config.
+    pub fn apply_loss_weights(&self, pc: &mut policy::PolicyConfig) {
+        for (weight, set) in [
+            (&mut pc.lambda_vis, self.lambda_vis),
+            (&mut pc.lambda_lin, self.lambda_lin),
+            (&mut pc.lambda_act, self.lambda_act),
+        ] {
+            if let Some(w) = set {
+                *weight = w;
+            }
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -214,12 +229,6 @@ fn ten() -> u64 {
 fn hundred() -> u64 {
     100
 }
-fn tenth() -> f64 {
-    0.1
-}
-fn unit() -> f64 {
-    1.0
-}
 fn pretrain_steps() -> u64 {
     300
 }
@@ -293,6 +302,7 @@ impl TrainConfig {
             ("lambda_lin", m.lambda_lin),
             ("lambda_act", m.lambda_act),
         ] {
+            let Some(w) = w else { continue };
             if !(w.is_finite() && w >= 0.0) {
                 return Err(format!(
                     "model.{name} must be a finite weight >= 0, got {w}"
@@ -334,6 +344,11 @@ mod tests {
 
     const TINY: &str = include_str!("../../../configs/sim_tiny.toml");
 
+    fn paper_policy() -> policy::PolicyConfig {
+        let dit = policy::action_head::DitConfig::preset("small").unwrap();
+        policy::PolicyConfig::libero(dit, (64, 256), 64)
+    }
+
     fn with(sets: &[&str]) -> Result<TrainConfig, String> {
         let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
         TrainConfig::parse(TINY, &sets)
@@ -341,12 +356,16 @@ mod tests {
 
     #[test]
     fn loss_weights_default_to_the_papers_and_can_be_set() {
-        let m = with(&[]).unwrap().model;
-        assert_eq!((m.lambda_vis, m.lambda_lin, m.lambda_act), (0.1, 0.1, 1.0));
-        let m = with(&["model.lambda_lin=1.5", "model.lambda_act=2"])
-            .unwrap()
-            .model;
-        assert_eq!((m.lambda_vis, m.lambda_lin, m.lambda_act), (0.1, 1.5, 2.0));
+        let weights = |sets: &[&str]| {
+            let mut pc = paper_policy();
+            with(sets).unwrap().model.apply_loss_weights(&mut pc);
+            (pc.lambda_vis, pc.lambda_lin, pc.lambda_act)
+        };
+        assert_eq!(weights(&[]), (0.1, 0.1, 1.0));
+        assert_eq!(
+            weights(&["model.lambda_lin=1.5", "model.lambda_act=2"]),
+            (0.1, 1.5, 2.0)
+        );
     }
 
     #[test]

@@ -244,9 +244,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     pc.euler_steps = cfg.model.euler_steps;
     pc.repeated_diffusion_steps = cfg.model.repeated_diffusion_steps;
     pc.freeze_vision_tower = cfg.model.freeze_vision_tower;
-    pc.lambda_vis = cfg.model.lambda_vis;
-    pc.lambda_lin = cfg.model.lambda_lin;
-    pc.lambda_act = cfg.model.lambda_act;
+    cfg.model.apply_loss_weights(&mut pc);
     pc.action_dim = ds
         .info
         .width(&ds.root, &cfg.data.action)
