@@ -15,6 +15,12 @@ use sim::task::Suite;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
+/// The recording perturbations' defaults, shared by the command line and [`RecordArgs::new`].
+const DEFAULT_NOISE: f32 = 0.05;
+const DEFAULT_YAW_NOISE: f32 = 0.5;
+const DEFAULT_GRIPPER_GLITCH: f32 = 0.02;
+const DEFAULT_DRIFT: f32 = 0.03;
+
 #[derive(clap::Args)]
 pub struct RecordArgs {
     /// spatial, object, goal, long, a comma list, or all.
@@ -29,19 +35,19 @@ pub struct RecordArgs {
     pub resolution: u32,
     /// Std of the noise added to the executed translation actions, for diverse
     /// demonstrations; the recorded action is the expert's clean one (DART).
-    #[arg(long, default_value_t = 0.05)]
+    #[arg(long, default_value_t = DEFAULT_NOISE)]
     pub noise: f32,
     /// Std of the noise added to the executed yaw action, so every phase shows a turned
     /// gripper and the label that turns it back (the episodes start turned by up to 0.2 rad).
-    #[arg(long, default_value_t = 0.5)]
+    #[arg(long, default_value_t = DEFAULT_YAW_NOISE)]
     pub yaw_noise: f32,
     /// Per-step probability that the executed gripper command is inverted for 3 steps (a
     /// missed grasp or a drop the expert then recovers from); labels stay the expert's.
-    #[arg(long, default_value_t = 0.02)]
+    #[arg(long, default_value_t = DEFAULT_GRIPPER_GLITCH)]
     pub gripper_glitch: f32,
     /// Per-step probability that the executed horizontal move goes in one random direction for
     /// 5 steps instead of the expert's (4.5 cm off its path), labels staying the expert's.
-    #[arg(long, default_value_t = 0.03)]
+    #[arg(long, default_value_t = DEFAULT_DRIFT)]
     pub drift: f32,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -67,10 +73,10 @@ impl RecordArgs {
             episodes_per_task,
             out: out.to_owned(),
             resolution,
-            noise: 0.05,
-            yaw_noise: 0.5,
-            gripper_glitch: 0.02,
-            drift: 0.03,
+            noise: DEFAULT_NOISE,
+            yaw_noise: DEFAULT_YAW_NOISE,
+            gripper_glitch: DEFAULT_GRIPPER_GLITCH,
+            drift: DEFAULT_DRIFT,
             seed: 0,
             first_init: 0,
             video: false,
