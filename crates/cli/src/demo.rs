@@ -28,8 +28,10 @@ pub struct DemoArgs {
     /// Evaluation episodes per task.
     #[arg(long, default_value_t = 5)]
     pub eval_episodes: usize,
-    /// Actions executed from each predicted chunk before the policy is queried again.
-    #[arg(long, default_value_t = 4)]
+    /// Actions executed from each predicted chunk (8) before the policy is queried again.
+    /// Every 2 actions the policy corrects its own misses twice as often as at 4 (README,
+    /// "The demo"), at twice the queries.
+    #[arg(long, default_value_t = 2)]
     pub replan: usize,
     /// Overrides every suite's episode step budget (short smoke runs).
     #[arg(long)]
@@ -62,6 +64,10 @@ pub struct DemoArgs {
     #[arg(long)]
     pub json: bool,
 }
+
+/// Evaluation episodes run in lockstep, one batched forward pass per query: a whole suite at
+/// the default 5 episodes per task (30–35 episodes).
+const EVAL_BATCH: usize = 64;
 
 /// Table 4's rows: the CoT variants, in the paper's order.
 const ABLATION: [CotMode; 4] = [
@@ -208,6 +214,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         episodes_per_task: args.eval_episodes,
         seed: eval_seed,
         replan: args.replan,
+        batch: EVAL_BATCH,
         renderer: sim::Renderer {
             width: args.resolution,
             height: args.resolution,
@@ -307,10 +314,11 @@ pub fn run(args: &DemoArgs) -> Result<()> {
 
     println!(
         "\nSuccess rate (%) on the embedded benchmark, {} episodes per task from initial states \
-         {}.. (mod {}), seed {}:\n",
+         {}.. (mod {}), a new chunk every {} actions, seed {}:\n",
         args.eval_episodes,
         eval.seed % sim::INIT_STATES as u64,
         sim::INIT_STATES,
+        args.replan,
         args.seed
     );
     let (expert, random) = (Rates::of(&expert), Rates::of(&random));
@@ -406,6 +414,7 @@ fn variant_in_children(
         .args(["--episodes", &args.eval_episodes.to_string()])
         .args(["--seed", &eval_seed.to_string()])
         .args(["--replan", &args.replan.to_string()])
+        .args(["--batch", &EVAL_BATCH.to_string()])
         .args(["--res", &args.resolution.to_string()])
         .arg("--out")
         .arg(args.out.join(format!("report-{name}")));

@@ -51,6 +51,11 @@ pub enum SimCommand {
         /// Actions executed from each chunk before the policy is queried again.
         #[arg(long, default_value_t = 8)]
         replan: usize,
+        /// Episodes of a task run in lockstep, their observations batched into one forward
+        /// pass (checkpoint policies; the others run one at a time). Sampling noise is drawn
+        /// per batch, so only 1 reproduces a `--server` run exactly.
+        #[arg(long, default_value_t = 1)]
+        batch: usize,
         /// Image side in pixels for policies that look at images.
         #[arg(long, default_value_t = 64)]
         res: u32,
@@ -111,6 +116,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             episodes,
             seed,
             replan,
+            batch,
             res,
             max_steps,
             trace,
@@ -150,6 +156,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 episodes_per_task: episodes,
                 seed,
                 replan,
+                batch,
                 renderer: sim::Renderer::new(res, res)?,
                 max_steps,
                 ..sim::EvalConfig::default()

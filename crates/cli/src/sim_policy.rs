@@ -5,7 +5,7 @@ use anyhow::Result;
 use sim::render::RgbImage as SimRgb;
 use sim::{Observation, Policy, SimError};
 use std::path::Path;
-use train::inference::LoadedPolicy;
+use train::inference::{ActInput, LoadedPolicy};
 
 pub struct CheckpointPolicy {
     loaded: LoadedPolicy,
@@ -54,6 +54,34 @@ impl Policy for CheckpointPolicy {
             .act(&images, &self.instruction, Some(&obs.state))
             .map_err(|e| policy_error(&e.to_string()))?;
         Ok(to_sim_actions(chunk.iter().map(Vec::as_slice)))
+    }
+
+    fn max_batch(&self) -> usize {
+        usize::MAX
+    }
+
+    fn act_batch(&mut self, obs: &[Observation]) -> Result<Vec<Vec<sim::world::Action>>, SimError> {
+        let images = obs
+            .iter()
+            .map(|o| Ok([to_image(&o.agent_rgb)?, to_image(&o.wrist_rgb)?]))
+            .collect::<Result<Vec<_>, SimError>>()?;
+        let inputs: Vec<ActInput> = images
+            .iter()
+            .zip(obs)
+            .map(|(images, o)| ActInput {
+                images,
+                instruction: &o.instruction,
+                state: Some(&o.state),
+            })
+            .collect();
+        let chunks = self
+            .loaded
+            .act_batch(&inputs)
+            .map_err(|e| policy_error(&e.to_string()))?;
+        Ok(chunks
+            .iter()
+            .map(|chunk| to_sim_actions(chunk.iter().map(Vec::as_slice)))
+            .collect())
     }
 }
 

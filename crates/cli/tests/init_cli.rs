@@ -102,6 +102,20 @@ fn an_init_checkpoint_runs_under_sim_eval_and_serve() {
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(text.contains("goal") && text.contains("overall"), "{text}");
+    // two episodes per task in lockstep, one batched forward pass per query
+    let report = tmp("init-eval-batched");
+    let o = dualcot()
+        .args(["sim", "eval", "--suite", "goal", "--episodes", "2"])
+        .args(["--batch", "2", "--max-steps", "12", "--policy"])
+        .arg(&dir)
+        .arg("--out")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let md = std::fs::read_to_string(report.join("report.md")).unwrap();
+    assert!(md.contains("replan 8, 2 episodes per batch"), "{md}");
+    assert!(md.contains("| **goal** | all | (max 12 steps) |"), "{md}");
 
     let (mut server, port) = common::serve(&dir);
     let mut stream = TcpStream::connect(("127.0.0.1", port)).unwrap();

@@ -7,7 +7,7 @@ use crate::grasps::{GraspLog, GraspSummary};
 use crate::policy::{Observation, Policy};
 use crate::render::{Renderer, RgbImage, View};
 use crate::task::{Suite, INIT_STATES};
-use crate::world::World;
+use crate::world::{Action, World};
 use crate::SimError;
 use serde::{Deserialize, Serialize};
 
@@ -19,6 +19,11 @@ pub struct EvalConfig {
     pub seed: u64,
     /// Actions executed from each chunk before the policy is queried again (≥ 1).
     pub replan: usize,
+    /// Consecutive episodes of a suite (task by task) run in lockstep, their observations
+    /// batched into one query (≥ 1; capped by the policy's [`Policy::max_batch`], which is 1
+    /// for policies with per-episode state). A learned policy draws one noise tensor per
+    /// batch, so its results depend on the batch size.
+    pub batch: usize,
     pub renderer: Renderer,
     /// Overrides every suite's step budget.
     pub max_steps: Option<usize>,
@@ -34,6 +39,7 @@ impl Default for EvalConfig {
             episodes_per_task: 10,
             seed: 0,
             replan: 8,
+            batch: 1,
             renderer: Renderer::default(),
             max_steps: None,
             rollouts_per_suite: 2,
@@ -116,12 +122,19 @@ pub struct EvalReport {
     pub policy: String,
     pub seed: u64,
     pub replan: usize,
+    /// Episodes per batched query (absent in older reports: 1).
+    #[serde(default = "one")]
+    pub batch: usize,
     pub suites: Vec<SuiteResult>,
     pub episodes: Vec<EpisodeResult>,
     /// Mean of the per-suite success rates.
     pub overall: f32,
     #[serde(skip)]
     pub rollouts: Vec<Rollout>,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl EvalReport {
@@ -140,8 +153,15 @@ impl EvalReport {
     /// A markdown table: one row per task, a summary row per suite, and the overall rate.
     pub fn markdown(&self) -> String {
         let mut s = format!(
-            "# Evaluation: policy `{}` (seed {}, replan {})\n\n| suite | task | instruction | success | sub-tasks done | episodes | mean steps |\n|---|---|---|---|---|---|---|\n",
-            self.policy, self.seed, self.replan
+            "# Evaluation: policy `{}` (seed {}, replan {}{})\n\n| suite | task | instruction | success | sub-tasks done | episodes | mean steps |\n|---|---|---|---|---|---|---|\n",
+            self.policy,
+            self.seed,
+            self.replan,
+            if self.batch > 1 {
+                format!(", {} episodes per batch", self.batch)
+            } else {
+                String::new()
+            }
         );
         for r in &self.suites {
             for t in &r.tasks {
@@ -248,6 +268,11 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
             "replan interval must be at least 1".into(),
         ));
     }
+    if cfg.batch == 0 {
+        return Err(SimError::Config(
+            "evaluation batch must be at least 1 episode".into(),
+        ));
+    }
     if cfg.episodes_per_task == 0 || cfg.episodes_per_task > INIT_STATES {
         return Err(SimError::Config(format!(
             "episodes per task must be in 1..={INIT_STATES}, got {}",
@@ -257,28 +282,49 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
     if cfg.suites.is_empty() {
         return Err(SimError::Config("no suites selected".into()));
     }
+    let batch = cfg.batch.min(policy.max_batch()).max(1);
     let mut suites = Vec::new();
     let mut episodes = Vec::new();
     let mut rollouts = Vec::new();
     for &suite in &cfg.suites {
         let tasks = suite.tasks();
         let max_steps = cfg.max_steps.unwrap_or(suite.max_steps());
-        let mut task_results = Vec::new();
+        let n = cfg.episodes_per_task;
+        // (task, episode) in task order; `batch` consecutive ones run in lockstep
+        let order: Vec<(usize, usize)> = (0..tasks.len())
+            .flat_map(|t| (0..n).map(move |e| (t, e)))
+            .collect();
+        let init_of = |e: usize| (cfg.seed as usize % INIT_STATES + e) % INIT_STATES;
+        let mut totals = vec![(0usize, 0usize, 0.0f32); tasks.len()]; // successes, steps, sub-tasks
         let mut kept = 0;
         // besides the planned rollouts, keep the suite's first failure (among the first 20
         // episodes) so the strip shows both outcomes
         let (mut kept_fail, mut probes) = (false, 0);
-        for task in &tasks {
-            let mut succ = 0;
-            let mut steps_sum = 0usize;
-            let mut subtask_sum = 0.0f32;
-            for e in 0..cfg.episodes_per_task {
-                let init = (cfg.seed as usize % INIT_STATES + e) % INIT_STATES;
-                // keep the first episode of evenly spread tasks
-                let keep = kept < cfg.rollouts_per_suite
-                    && e == 0
-                    && task.index * cfg.rollouts_per_suite.max(1) / tasks.len().max(1) >= kept;
-                let probe = !keep && !kept_fail && probes < 20 && cfg.rollouts_per_suite > 0;
+        let rps = cfg.rollouts_per_suite;
+        // keep the first episode of evenly spread tasks
+        let planned = |task: &crate::task::Task, e: usize, kept: usize| {
+            kept < rps && e == 0 && task.index * rps.max(1) / tasks.len().max(1) >= kept
+        };
+        for group in order.chunks(batch) {
+            // Which episodes are kept is decided in episode order after the group has run (a
+            // probe depends on the outcomes before it); frames are recorded for every episode
+            // that could still be chosen given the state at the group's start.
+            let can_probe = !kept_fail && probes < 20 && rps > 0;
+            let starts: Vec<(&crate::task::Task, usize, bool)> = group
+                .iter()
+                .map(|&(t, e)| {
+                    (
+                        &tasks[t],
+                        init_of(e),
+                        can_probe || planned(&tasks[t], e, kept),
+                    )
+                })
+                .collect();
+            let runs = run_episodes(policy, &starts, max_steps, cfg)?;
+            for (&(t, e), run) in group.iter().zip(runs) {
+                let (task, init) = (&tasks[t], init_of(e));
+                let keep = planned(task, e, kept);
+                let probe = !keep && !kept_fail && probes < 20 && rps > 0;
                 probes += probe as usize;
                 let EpisodeRun {
                     success,
@@ -287,7 +333,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
                     grasps,
                     agreement,
                     subtasks_done,
-                } = run_episode(policy, task, init, max_steps, cfg, keep || probe)?;
+                } = run;
                 if keep || (probe && !success) {
                     kept += keep as usize;
                     kept_fail |= !success;
@@ -300,9 +346,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
                         frames,
                     });
                 }
-                succ += success as usize;
-                steps_sum += steps;
-                episodes.push(EpisodeResult {
+                let episode = EpisodeResult {
                     suite,
                     task_index: task.index,
                     init_index: init,
@@ -312,11 +356,18 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
                     agreement,
                     subtasks_done,
                     subtasks: task.goals.len(),
-                });
-                subtask_sum += episodes.last().map_or(0.0, EpisodeResult::subtask_fraction);
+                };
+                let total = &mut totals[t];
+                total.0 += success as usize;
+                total.1 += steps;
+                total.2 += episode.subtask_fraction();
+                episodes.push(episode);
             }
-            let n = cfg.episodes_per_task;
-            task_results.push(TaskResult {
+        }
+        let task_results: Vec<TaskResult> = tasks
+            .iter()
+            .zip(&totals)
+            .map(|(task, &(succ, steps_sum, subtask_sum))| TaskResult {
                 task_index: task.index,
                 instruction: task.instruction.clone(),
                 episodes: n,
@@ -324,8 +375,8 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
                 success_rate: succ as f32 / n as f32,
                 mean_steps: steps_sum as f32 / n as f32,
                 subtasks_done: subtask_sum / n as f32,
-            });
-        }
+            })
+            .collect();
         let n: usize = task_results.iter().map(|t| t.episodes).sum();
         let s: usize = task_results.iter().map(|t| t.successes).sum();
         let steps: f32 = task_results
@@ -354,6 +405,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
         policy: policy.name().to_string(),
         seed: cfg.seed,
         replan: cfg.replan,
+        batch,
         suites,
         episodes,
         overall,
@@ -377,75 +429,163 @@ fn leading_goals_done(task: &crate::task::Task, world: &World) -> usize {
     task.current_subtask(world).unwrap_or(task.goals.len())
 }
 
-fn run_episode(
-    policy: &mut dyn Policy,
-    task: &crate::task::Task,
-    init: usize,
+/// One episode in flight.
+struct Running<'t> {
+    task: &'t crate::task::Task,
+    world: World,
+    /// Noise-free, so a pure function of the state: the label of every state the policy
+    /// reaches.
+    expert: Expert,
+    agreement: AgreementLog,
+    grasps: GraspLog,
+    /// Agent-view frames every `every` steps, when this episode keeps them.
+    frames: Option<Vec<RgbImage>>,
+    every: usize,
+    success: bool,
+    subtasks_done: usize,
     max_steps: usize,
-    cfg: &EvalConfig,
-    keep_frames: bool,
-) -> Result<EpisodeRun, SimError> {
-    let mut world = task.initial_state(init)?;
-    // noise-free, so a pure function of the state: the label of every state the policy reaches
-    let mut expert = Expert::new(task.clone(), 0.0, 0);
-    let mut agreement = AgreementLog::default();
-    policy.reset(&task.instruction)?;
-    let mut frames = Vec::new();
-    let mut grasps = GraspLog::default();
-    let every = (max_steps / 12).max(1);
-    let mut success = task.success(&world);
-    let mut subtasks_done = leading_goals_done(task, &world);
-    while !success && world.steps < max_steps {
+}
+
+impl<'t> Running<'t> {
+    fn start(
+        task: &'t crate::task::Task,
+        init: usize,
+        max_steps: usize,
+        keep_frames: bool,
+    ) -> Result<Self, SimError> {
+        let world = task.initial_state(init)?;
+        Ok(Self {
+            task,
+            success: task.success(&world),
+            subtasks_done: leading_goals_done(task, &world),
+            world,
+            expert: Expert::new(task.clone(), 0.0, 0),
+            agreement: AgreementLog::default(),
+            grasps: GraspLog::default(),
+            frames: keep_frames.then(Vec::new),
+            every: (max_steps / 12).max(1),
+            max_steps,
+        })
+    }
+
+    fn finished(&self) -> bool {
+        self.success || self.world.steps >= self.max_steps
+    }
+
+    fn observe(&self, renderer: &Renderer, images: bool) -> Observation {
         let mut obs = Observation {
-            instruction: task.instruction.clone(),
-            step: world.steps,
-            state: world.proprio(),
+            instruction: self.task.instruction.clone(),
+            step: self.world.steps,
+            state: self.world.proprio(),
             agent_rgb: None,
             wrist_rgb: None,
             agent_depth: None,
             wrist_depth: None,
-            world: world.clone(),
+            world: self.world.clone(),
         };
-        if policy.needs_images() {
-            let v = cfg.renderer.render_views(&world);
+        if images {
+            let v = renderer.render_views(&self.world);
             obs.agent_rgb = Some(v.agent_rgb);
             obs.wrist_rgb = Some(v.wrist_rgb);
             obs.agent_depth = Some(v.agent_depth);
             obs.wrist_depth = Some(v.wrist_depth);
         }
-        let chunk = policy.act(&obs)?;
-        if chunk.is_empty() {
-            return Err(SimError::EmptyChunk {
-                policy: policy.name().to_string(),
-                step: world.steps,
-            });
-        }
-        for a in chunk.iter().take(cfg.replan) {
-            if keep_frames && world.steps % every == 0 {
-                frames.push(cfg.renderer.render(&world, View::Agent).0);
+        obs
+    }
+
+    /// Execute the first `replan` actions of `chunk`, or fewer if the episode ends.
+    fn execute(
+        &mut self,
+        chunk: &[Action],
+        replan: usize,
+        renderer: &Renderer,
+    ) -> Result<(), SimError> {
+        for a in chunk.iter().take(replan) {
+            if let Some(frames) = &mut self.frames {
+                if self.world.steps.is_multiple_of(self.every) {
+                    frames.push(renderer.render(&self.world, View::Agent).0);
+                }
             }
-            let (was_open, subtask) = (!world.gripper.closed, task.current_subtask(&world));
-            agreement.record(a, &expert.act(&world).0);
-            world.step(a)?;
-            if was_open && world.gripper.closed {
-                grasps.record_closing(task, subtask, &world);
+            let w = &mut self.world;
+            let (was_open, subtask) = (!w.gripper.closed, self.task.current_subtask(w));
+            self.agreement.record(a, &self.expert.act(w).0);
+            w.step(a)?;
+            if was_open && w.gripper.closed {
+                self.grasps.record_closing(self.task, subtask, w);
             }
-            success = task.success(&world);
-            subtasks_done = subtasks_done.max(leading_goals_done(task, &world));
-            if success || world.steps >= max_steps {
+            self.success = self.task.success(w);
+            self.subtasks_done = self.subtasks_done.max(leading_goals_done(self.task, w));
+            if self.finished() {
                 break;
             }
         }
+        Ok(())
     }
-    if keep_frames {
-        frames.push(cfg.renderer.render(&world, View::Agent).0);
+
+    fn end(self, renderer: &Renderer) -> EpisodeRun {
+        let frames = self.frames.map_or_else(Vec::new, |mut f| {
+            f.push(renderer.render(&self.world, View::Agent).0);
+            f
+        });
+        EpisodeRun {
+            success: self.success,
+            steps: self.world.steps,
+            frames,
+            grasps: self.grasps,
+            agreement: self.agreement,
+            subtasks_done: self.subtasks_done,
+        }
     }
-    Ok(EpisodeRun {
-        success,
-        steps: world.steps,
-        frames,
-        grasps,
-        agreement,
-        subtasks_done,
-    })
+}
+
+/// Run one episode per `(task, initial state, keep frames)` in lockstep: at every query the
+/// observations of the episodes still running go to the policy together, and each executes
+/// its own chunk. `reset` is called for each at its start.
+fn run_episodes(
+    policy: &mut dyn Policy,
+    starts: &[(&crate::task::Task, usize, bool)],
+    max_steps: usize,
+    cfg: &EvalConfig,
+) -> Result<Vec<EpisodeRun>, SimError> {
+    let mut runs = Vec::with_capacity(starts.len());
+    for &(task, init, keep) in starts {
+        policy.reset(&task.instruction)?;
+        runs.push(Running::start(task, init, max_steps, keep)?);
+    }
+    let images = policy.needs_images();
+    loop {
+        let active: Vec<usize> = (0..runs.len()).filter(|&i| !runs[i].finished()).collect();
+        if active.is_empty() {
+            break;
+        }
+        let obs: Vec<Observation> = active
+            .iter()
+            .map(|&i| runs[i].observe(&cfg.renderer, images))
+            .collect();
+        // a group of one is a policy that does not batch (or a last partial group): `act`
+        let chunks = match (starts.len(), obs.as_slice()) {
+            (1, [one]) => vec![policy.act(one)?],
+            _ => policy.act_batch(&obs)?,
+        };
+        if chunks.len() != obs.len() {
+            return Err(SimError::Policy {
+                policy: policy.name().to_string(),
+                message: format!(
+                    "returned {} chunks for {} observations",
+                    chunks.len(),
+                    obs.len()
+                ),
+            });
+        }
+        for (&i, chunk) in active.iter().zip(&chunks) {
+            if chunk.is_empty() {
+                return Err(SimError::EmptyChunk {
+                    policy: policy.name().to_string(),
+                    step: runs[i].world.steps,
+                });
+            }
+            runs[i].execute(chunk, cfg.replan, &cfg.renderer)?;
+        }
+    }
+    Ok(runs.into_iter().map(|r| r.end(&cfg.renderer)).collect())
 }

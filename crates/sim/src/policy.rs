@@ -32,6 +32,18 @@ pub trait Policy: Send {
     fn reset(&mut self, instruction: &str) -> Result<(), SimError>;
     /// An action chunk (at least one action).
     fn act(&mut self, obs: &Observation) -> Result<Vec<Action>, SimError>;
+    /// How many episodes' observations `act_batch` takes at once. 1 (the default) for
+    /// policies that keep per-episode state between `reset`s (an expert's noise, a trace, a
+    /// server connection); a stateless learned policy can batch any number.
+    fn max_batch(&self) -> usize {
+        1
+    }
+    /// One chunk per observation, from episodes running in lockstep — possibly of different
+    /// tasks, so a batching policy reads each one's `instruction` from its observation
+    /// (`reset` was called for each at its start). The default queries them one by one.
+    fn act_batch(&mut self, obs: &[Observation]) -> Result<Vec<Vec<Action>>, SimError> {
+        obs.iter().map(|o| self.act(o)).collect()
+    }
     /// Whether observations must carry rendered images (false skips rendering).
     fn needs_images(&self) -> bool {
         true
