@@ -51,9 +51,9 @@ pub enum SimCommand {
         /// Actions executed from each chunk before the policy is queried again.
         #[arg(long, default_value_t = 8)]
         replan: usize,
-        /// Episodes of a task run in lockstep, their observations batched into one forward
-        /// pass (checkpoint policies; the others run one at a time). Sampling noise is drawn
-        /// per batch, so only 1 reproduces a `--server` run exactly.
+        /// Consecutive episodes of a suite run in lockstep, their observations batched into
+        /// one forward pass (checkpoint policies; the others run one at a time). Sampling
+        /// noise is drawn per batch, so only 1 reproduces a `--server` run exactly.
         #[arg(long, default_value_t = 1)]
         batch: usize,
         /// Image side in pixels for policies that look at images.

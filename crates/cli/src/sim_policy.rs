@@ -9,7 +9,6 @@ use train::inference::{ActInput, LoadedPolicy};
 
 pub struct CheckpointPolicy {
     loaded: LoadedPolicy,
-    instruction: String,
 }
 
 impl CheckpointPolicy {
@@ -17,7 +16,6 @@ impl CheckpointPolicy {
         let ckpt = train::checkpoint::resolve(dir)?;
         Ok(Self {
             loaded: LoadedPolicy::load(&ckpt, tch::Device::Cpu)?,
-            instruction: String::new(),
         })
     }
 }
@@ -42,18 +40,16 @@ impl Policy for CheckpointPolicy {
         "checkpoint"
     }
 
-    fn reset(&mut self, instruction: &str) -> Result<(), SimError> {
-        self.instruction = instruction.to_owned();
+    /// Stateless: every observation carries its instruction.
+    fn reset(&mut self, _instruction: &str) -> Result<(), SimError> {
         Ok(())
     }
 
+    /// A batch of one (what `LoadedPolicy::act` runs too).
     fn act(&mut self, obs: &Observation) -> Result<Vec<sim::world::Action>, SimError> {
-        let images = [to_image(&obs.agent_rgb)?, to_image(&obs.wrist_rgb)?];
-        let chunk = self
-            .loaded
-            .act(&images, &self.instruction, Some(&obs.state))
-            .map_err(|e| policy_error(&e.to_string()))?;
-        Ok(to_sim_actions(chunk.iter().map(Vec::as_slice)))
+        self.act_batch(std::slice::from_ref(obs))?
+            .pop()
+            .ok_or_else(|| policy_error("the policy returned no chunk"))
     }
 
     fn max_batch(&self) -> usize {
