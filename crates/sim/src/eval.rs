@@ -289,10 +289,10 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
     for &suite in &cfg.suites {
         let tasks = suite.tasks();
         let max_steps = cfg.max_steps.unwrap_or(suite.max_steps());
-        let n = cfg.episodes_per_task;
+        let per_task = cfg.episodes_per_task;
         // (task, episode) in task order; `batch` consecutive ones run in lockstep
         let order: Vec<(usize, usize)> = (0..tasks.len())
-            .flat_map(|t| (0..n).map(move |e| (t, e)))
+            .flat_map(|t| (0..per_task).map(move |e| (t, e)))
             .collect();
         let init_of = |e: usize| (cfg.seed as usize % INIT_STATES + e) % INIT_STATES;
         let mut totals = vec![(0usize, 0usize, 0.0f32); tasks.len()]; // successes, steps, sub-tasks
@@ -305,11 +305,12 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
         let planned = |task: &crate::task::Task, e: usize, kept: usize| {
             kept < rps && e == 0 && task.index * rps.max(1) / tasks.len().max(1) >= kept
         };
+        let probing = |kept_fail: bool, probes: usize| !kept_fail && probes < 20 && rps > 0;
         for group in order.chunks(batch) {
             // Which episodes are kept is decided in episode order after the group has run (a
             // probe depends on the outcomes before it); frames are recorded for every episode
             // that could still be chosen given the state at the group's start.
-            let can_probe = !kept_fail && probes < 20 && rps > 0;
+            let can_probe = probing(kept_fail, probes);
             let starts: Vec<(&crate::task::Task, usize, bool)> = group
                 .iter()
                 .map(|&(t, e)| {
@@ -324,7 +325,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
             for (&(t, e), run) in group.iter().zip(runs) {
                 let (task, init) = (&tasks[t], init_of(e));
                 let keep = planned(task, e, kept);
-                let probe = !keep && !kept_fail && probes < 20 && rps > 0;
+                let probe = !keep && probing(kept_fail, probes);
                 probes += probe as usize;
                 let EpisodeRun {
                     success,
@@ -370,11 +371,11 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
             .map(|(task, &(succ, steps_sum, subtask_sum))| TaskResult {
                 task_index: task.index,
                 instruction: task.instruction.clone(),
-                episodes: n,
+                episodes: per_task,
                 successes: succ,
-                success_rate: succ as f32 / n as f32,
-                mean_steps: steps_sum as f32 / n as f32,
-                subtasks_done: subtask_sum / n as f32,
+                success_rate: succ as f32 / per_task as f32,
+                mean_steps: steps_sum as f32 / per_task as f32,
+                subtasks_done: subtask_sum / per_task as f32,
             })
             .collect();
         let n: usize = task_results.iter().map(|t| t.episodes).sum();
