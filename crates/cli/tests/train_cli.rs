@@ -1,7 +1,8 @@
 //! `dualcot train` as a process: a run killed with SIGKILL and resumed repeats the losses of an
 //! uninterrupted run after the last checkpoint, and leaves no corrupt checkpoint behind. The run
 //! keeps an EMA of its weights, so a resume that continued from the averaged weights
-//! (`policy.safetensors`) instead of the raw ones (`train_weights.safetensors`) would show.
+//! (`policy.safetensors`) instead of the raw ones (`train_weights.safetensors`) would show, and
+//! draws frames by task repeats, so the resumed epochs are those of the weighted pool.
 
 mod common;
 
@@ -10,6 +11,16 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
+
+/// Five of the `goal` suite's seven tasks, left out by `data.task_repeats`: the two left make an
+/// epoch of ~120 samples, so the 40 steps of 4 cross epoch boundaries of the weighted pool.
+const LEFT_OUT: [&str; 5] = [
+    "put the red block in the bowl",
+    "put the red block on the plate",
+    "stack the red block on the blue block",
+    "put the bowl on the plate",
+    "put the green block in the bowl",
+];
 
 fn train_cmd(dataset: &Path, out: &Path, resume: bool) -> Command {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_dualcot"));
@@ -27,7 +38,10 @@ fn train_cmd(dataset: &Path, out: &Path, resume: bool) -> Command {
         "output.log_every=1".into(),
         "output.keep=2".into(),
         "optim.ema_decay=0.9".into(),
-    ] {
+    ]
+    .into_iter()
+    .chain(LEFT_OUT.iter().map(|t| format!("data.task_repeats.{t}=0")))
+    {
         cmd.args(["--set", &set]);
     }
     if resume {
@@ -60,6 +74,13 @@ fn killed_and_resumed_run_matches_the_uninterrupted_one() {
     );
     let reference = losses(&straight);
     assert_eq!(reference.len(), 40);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let epoch: usize = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("task repeats: 5 task(s) reweighted, an epoch draws "))
+        .and_then(|rest| rest.split(' ').next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no task repeats line in:\n{stdout}"));
+    assert!(epoch < 40 * 4, "an epoch of {epoch} samples is not crossed");
 
     let killed = tmp("train-cli-killed");
     let mut child = train_cmd(&dataset, &killed, false)

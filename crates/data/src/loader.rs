@@ -1,8 +1,9 @@
 //! The training loader: an epoch order shuffled deterministically by seed, cut into batches,
 //! decoded by worker threads ahead of the trainer through a bounded queue, handed out in order.
 
+use crate::dataset::LeRobotDataset;
 use crate::sample::{Sample, SampleReader};
-use crate::Result;
+use crate::{DataError, Result};
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc;
@@ -18,6 +19,10 @@ pub struct LoaderConfig {
     /// Batches decoded ahead of the consumer, at most.
     pub prefetch: usize,
     pub drop_last: bool,
+    /// The frames of one epoch, a frame listed k times to be drawn k times per epoch (weighted
+    /// sampling that keeps every epoch the same length); `None` = every frame once.
+    #[serde(skip)]
+    pub pool: Option<std::sync::Arc<Vec<usize>>>,
 }
 
 impl Default for LoaderConfig {
@@ -29,6 +34,7 @@ impl Default for LoaderConfig {
             workers: 2,
             prefetch: 4,
             drop_last: true,
+            pool: None,
         }
     }
 }
@@ -54,9 +60,54 @@ pub fn epoch_order(len: usize, seed: u64, epoch: u64, shuffle: bool) -> Vec<usiz
     order
 }
 
-/// Batches of frame indices for one epoch.
+/// The epoch pool that draws every frame of the tasks `repeats` names that many times per
+/// epoch (0 leaves a task out) and every other frame once; `None` when `repeats` is empty. Each
+/// name must be one of the dataset's tasks, written exactly as in `meta/tasks`.
+pub fn task_pool(
+    ds: &LeRobotDataset,
+    repeats: &BTreeMap<String, usize>,
+) -> Result<Option<Vec<usize>>> {
+    if repeats.is_empty() {
+        return Ok(None);
+    }
+    let in_dataset = |message: String| DataError::Dataset {
+        dataset: ds.root.clone(),
+        message,
+    };
+    let mut per_task: BTreeMap<i64, usize> = BTreeMap::new();
+    for (name, &k) in repeats {
+        let Some((&index, _)) = ds.tasks.iter().find(|(_, t)| *t == name) else {
+            let known: Vec<&str> = ds.tasks.values().map(String::as_str).collect();
+            return Err(in_dataset(format!(
+                "no task `{name}` to repeat; its tasks: {}",
+                known.join(" | ")
+            )));
+        };
+        per_task.insert(index, k);
+    }
+    let mut pool = Vec::new();
+    for i in 0..ds.len() {
+        let k = per_task.get(&ds.frame(i)?.task_index).copied().unwrap_or(1);
+        pool.extend(std::iter::repeat_n(i, k));
+    }
+    if pool.is_empty() {
+        return Err(in_dataset(format!(
+            "the task repeat counts leave none of its {} frames",
+            ds.len()
+        )));
+    }
+    Ok(Some(pool))
+}
+
+/// Batches of frame indices for one epoch of a dataset of `len` frames (or of `cfg.pool`).
 pub fn epoch_batches(len: usize, cfg: &LoaderConfig, epoch: u64) -> Vec<Vec<usize>> {
-    let order = epoch_order(len, cfg.seed, epoch, cfg.shuffle);
+    let order = match &cfg.pool {
+        None => epoch_order(len, cfg.seed, epoch, cfg.shuffle),
+        Some(pool) => epoch_order(pool.len(), cfg.seed, epoch, cfg.shuffle)
+            .into_iter()
+            .map(|i| pool[i])
+            .collect(),
+    };
     let size = cfg.batch_size.max(1);
     order
         .chunks(size)

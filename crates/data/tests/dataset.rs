@@ -4,7 +4,7 @@
 
 use data::cot::CotSource;
 use data::dataset::LeRobotDataset;
-use data::loader::{epoch_batches, for_each_batch, LoaderConfig};
+use data::loader::{epoch_batches, for_each_batch, task_pool, LoaderConfig};
 use data::meta::Feature;
 use data::sample::{SampleReader, SampleSchema};
 use data::table::{self, Column};
@@ -117,6 +117,18 @@ fn write_dataset(root: &Path, camera_dtype: &str, opts: WriterOptions) -> Vec<Ep
     }
     w.finish().unwrap();
     eps
+}
+
+/// The episodes of [`episodes`] with PNG cameras, for tests that do not look at video.
+fn write_png_dataset(root: &Path) {
+    write_dataset(
+        root,
+        "image",
+        WriterOptions {
+            video: None,
+            ..Default::default()
+        },
+    );
 }
 
 fn max_abs_diff(a: &RgbImage, b: &RgbImage) -> (u8, f64) {
@@ -505,14 +517,7 @@ fn token_id_cot_column_decodes_to_the_original_text() {
 #[test]
 fn loader_is_deterministic_and_covers_the_epoch() {
     let root = scratch("v30-loader");
-    write_dataset(
-        &root,
-        "image",
-        WriterOptions {
-            video: None,
-            ..Default::default()
-        },
-    );
+    write_png_dataset(&root);
     let ds = LeRobotDataset::open(&root).unwrap();
     let schema = SampleSchema {
         cameras: vec![AGENT.into()],
@@ -567,6 +572,63 @@ fn loader_is_deterministic_and_covers_the_epoch() {
     );
 }
 
+#[test]
+fn task_repeats_weigh_the_epoch_and_name_unknown_tasks() {
+    let root = scratch("v30-task-pool");
+    write_png_dataset(&root);
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let repeats = |pairs: &[(&str, usize)]| -> BTreeMap<String, usize> {
+        pairs.iter().map(|(t, k)| (t.to_string(), *k)).collect()
+    };
+    assert_eq!(task_pool(&ds, &BTreeMap::new()).unwrap(), None);
+
+    // episodes: red block (12 frames), drawer (9), red block (7)
+    let pool = task_pool(&ds, &repeats(&[("open the drawer", 3)]))
+        .unwrap()
+        .unwrap();
+    assert_eq!(pool.len(), 12 + 3 * 9 + 7);
+    let cfg = LoaderConfig {
+        batch_size: 5,
+        seed: 7,
+        drop_last: false,
+        pool: Some(std::sync::Arc::new(pool)),
+        ..Default::default()
+    };
+    for epoch in 0..2 {
+        let mut drawn = vec![0usize; ds.len()];
+        for i in epoch_batches(ds.len(), &cfg, epoch).concat() {
+            drawn[i] += 1;
+        }
+        for (i, &n) in drawn.iter().enumerate() {
+            let want = if ds.task(i).unwrap() == "open the drawer" {
+                3
+            } else {
+                1
+            };
+            assert_eq!(n, want, "frame {i} drawn {n} times in epoch {epoch}");
+        }
+    }
+    let pool = task_pool(&ds, &repeats(&[("pick up the red block", 0)]))
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        pool,
+        (12..21).collect::<Vec<_>>(),
+        "only the drawer's frames"
+    );
+
+    let err = task_pool(&ds, &repeats(&[("open the drawr", 2)]))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("no task `open the drawr`") && err.contains("open the drawer"),
+        "{err}"
+    );
+    let none = repeats(&[("open the drawer", 0), ("pick up the red block", 0)]);
+    let err = task_pool(&ds, &none).unwrap_err().to_string();
+    assert!(err.contains("leave none of its 28 frames"), "{err}");
+}
+
 fn open_err(root: &Path) -> String {
     LeRobotDataset::open(root)
         .err()
@@ -578,14 +640,7 @@ fn open_err(root: &Path) -> String {
 fn corrupt_inputs_are_errors_that_name_the_problem() {
     // truncated parquet
     let root = scratch("bad-truncated");
-    write_dataset(
-        &root,
-        "image",
-        WriterOptions {
-            video: None,
-            ..Default::default()
-        },
-    );
+    write_png_dataset(&root);
     let data = root.join("data/chunk-000/file-000.parquet");
     let bytes = std::fs::read(&data).unwrap();
     std::fs::write(&data, &bytes[..bytes.len() / 3]).unwrap();
@@ -594,14 +649,7 @@ fn corrupt_inputs_are_errors_that_name_the_problem() {
 
     // info.json naming a feature that is not there
     let root = scratch("bad-feature");
-    write_dataset(
-        &root,
-        "image",
-        WriterOptions {
-            video: None,
-            ..Default::default()
-        },
-    );
+    write_png_dataset(&root);
     let info_path = root.join("meta/info.json");
     let mut info: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
@@ -622,14 +670,7 @@ fn corrupt_inputs_are_errors_that_name_the_problem() {
 
     // frame index past the end, unknown episode, unknown feature
     let root = scratch("bad-index");
-    write_dataset(
-        &root,
-        "image",
-        WriterOptions {
-            video: None,
-            ..Default::default()
-        },
-    );
+    write_png_dataset(&root);
     let ds = LeRobotDataset::open(&root).unwrap();
     let e = ds.vector(ACTION, 10_000).unwrap_err().to_string();
     assert!(e.contains("10000") && e.contains("past the end"), "{e}");

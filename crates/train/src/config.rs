@@ -152,6 +152,11 @@ pub struct DataSection {
     /// the dataset) to build it once for all of them.
     #[serde(default)]
     pub teacher_cache_dir: Option<PathBuf>,
+    /// Weighted sampling by task: each frame of a task named here (exactly as in the dataset's
+    /// `meta/tasks`) is drawn this many times per epoch, 0 leaves the task out; other tasks'
+    /// frames once. E.g. the demo draws the long-horizon tasks' frames twice.
+    #[serde(default)]
+    pub task_repeats: std::collections::BTreeMap<String, usize>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -374,5 +379,22 @@ mod tests {
         assert!(err.contains("model.lambda_vis"), "{err}");
         let err = with(&["model.lambda_foo=1"]).unwrap_err();
         assert!(err.contains("lambda_foo"), "{err}");
+    }
+
+    #[test]
+    fn task_repeats_read_from_a_table_or_an_override() {
+        assert!(with(&[]).unwrap().data.task_repeats.is_empty());
+        let text = format!("{TINY}\n[data.task_repeats]\n\"open the drawer\" = 3\n");
+        let cfg =
+            TrainConfig::parse(&text, &["data.task_repeats.pick up the cup=0".into()]).unwrap();
+        let got: Vec<(&str, usize)> = cfg
+            .data
+            .task_repeats
+            .iter()
+            .map(|(t, k)| (t.as_str(), *k))
+            .collect();
+        assert_eq!(got, [("open the drawer", 3), ("pick up the cup", 0)]);
+        let err = with(&["data.task_repeats.open the drawer=-1"]).unwrap_err();
+        assert!(err.contains("task_repeats"), "{err}");
     }
 }

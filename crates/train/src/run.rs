@@ -362,17 +362,27 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     ];
     let mut metrics = MetricsLog::open(&out.join(METRICS_FILE))?;
 
+    let pool = data::loader::task_pool(&ds, &cfg.data.task_repeats)
+        .map_err(|e| input(format!("data.task_repeats: {e}")))?;
+    let epoch_frames = pool.as_ref().map_or(ds.len(), Vec::len);
+    if pool.is_some() {
+        println!(
+            "task repeats: {} task(s) reweighted, an epoch draws {epoch_frames} samples from {} frames",
+            cfg.data.task_repeats.len(),
+            ds.len()
+        );
+    }
     let loader = LoaderConfig {
         batch_size: o.batch_size,
         seed: o.seed,
         workers: cfg.data.workers,
+        pool: pool.map(std::sync::Arc::new),
         ..Default::default()
     };
     let per_epoch = data::loader::epoch_batches(ds.len(), &loader, 0).len();
     if per_epoch == 0 {
         return Err(input(format!(
-            "the dataset has {} frames, fewer than one batch of {}",
-            ds.len(),
+            "an epoch has {epoch_frames} frames, fewer than one batch of {}",
             o.batch_size
         )));
     }
