@@ -54,6 +54,17 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     let out = &cfg.output.dir;
     std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
     let ds = LeRobotDataset::open(&cfg.data.dataset).map_err(|e| input(e.to_string()))?;
+    // checked before the aux LM and the teacher cache take their minutes
+    let pool = data::loader::task_pool(&ds, &cfg.data.task_repeats)
+        .map_err(|e| input(format!("data.task_repeats: {e}")))?;
+    let epoch_samples = pool.as_ref().map_or(ds.len(), Vec::len);
+    if pool.is_some() {
+        println!(
+            "task repeats: {} task(s) reweighted, an epoch draws {epoch_samples} samples from {} frames",
+            cfg.data.task_repeats.len(),
+            ds.len()
+        );
+    }
 
     // normalisation from the dataset's stats
     let stats_path = cfg.data.dataset.join("meta/stats.json");
@@ -362,16 +373,6 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     ];
     let mut metrics = MetricsLog::open(&out.join(METRICS_FILE))?;
 
-    let pool = data::loader::task_pool(&ds, &cfg.data.task_repeats)
-        .map_err(|e| input(format!("data.task_repeats: {e}")))?;
-    let epoch_frames = pool.as_ref().map_or(ds.len(), Vec::len);
-    if pool.is_some() {
-        println!(
-            "task repeats: {} task(s) reweighted, an epoch draws {epoch_frames} samples from {} frames",
-            cfg.data.task_repeats.len(),
-            ds.len()
-        );
-    }
     let loader = LoaderConfig {
         batch_size: o.batch_size,
         seed: o.seed,
@@ -382,7 +383,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     let per_epoch = data::loader::epoch_batches(ds.len(), &loader, 0).len();
     if per_epoch == 0 {
         return Err(input(format!(
-            "an epoch has {epoch_frames} frames, fewer than one batch of {}",
+            "an epoch has {epoch_samples} samples, fewer than one batch of {}",
             o.batch_size
         )));
     }
