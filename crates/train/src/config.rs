@@ -154,7 +154,7 @@ pub struct DataSection {
     pub teacher_cache_dir: Option<PathBuf>,
     /// Weighted sampling by task: each frame of a task named here (exactly as in the dataset's
     /// `meta/tasks`) is drawn this many times per epoch, 0 leaves the task out; other tasks'
-    /// frames once. E.g. the demo draws the long-horizon tasks' frames twice.
+    /// frames once. E.g. `"put the bowl on the plate" = 2` draws that task's frames twice.
     #[serde(default)]
     pub task_repeats: std::collections::BTreeMap<String, usize>,
 }
