@@ -286,55 +286,71 @@ impl VisionModel {
     }
 
     /// The learned `side × side` position table, bilinearly resampled to each image's patch
-    /// grid (corners aligned), repeated over frames and put in merge-block order.
+    /// grid (corners aligned), repeated over frames and put in merge-block order. Computed once
+    /// per distinct grid: a batch of same-sized camera frames costs one resampling, not one per
+    /// image (its ~25 small ops and their backward each).
     fn position_embeddings(&self, grids: &[GridThw]) -> Result<Tensor> {
-        let side = self.config.grid_per_side();
-        let m = self.config.spatial_merge_size;
-        let weight = &self.pos_embed.weight;
+        let mut distinct: Vec<(GridThw, Tensor)> = Vec::new();
         let mut per_image = Vec::with_capacity(grids.len());
-        for &[t, h, w] in grids {
-            // coordinates of each patch row / column on the table, and its 2 neighbours
-            let axis = |n: i64| -> Result<(Tensor, Tensor, Tensor)> {
-                let pos =
-                    Tensor::f_linspace(0.0, (side - 1) as f64, n, (Kind::Float, weight.device()))?;
-                let lo = pos.f_to_kind(Kind::Int64)?;
-                let hi = lo.f_add_scalar(1)?.f_clamp_max(side - 1)?;
-                let frac = pos.f_sub(&lo)?;
-                Ok((lo, hi, frac))
+        for &grid in grids {
+            let pe = match distinct.iter().find(|(g, _)| *g == grid) {
+                Some((_, pe)) => pe.shallow_clone(),
+                None => {
+                    let pe = self.position_embedding(grid)?;
+                    distinct.push((grid, pe.shallow_clone()));
+                    pe
+                }
             };
-            let (h_lo, h_hi, dh) = axis(h)?;
-            let (w_lo, w_hi, dw) = axis(w)?;
-            let corner = |rows: &Tensor, cols: &Tensor| -> Result<Tensor> {
-                let idx = rows
-                    .f_mul_scalar(side)?
-                    .f_unsqueeze(1)?
-                    .f_add(&cols.f_unsqueeze(0)?)?
-                    .f_flatten(0, 1)?;
-                Ok(weight.f_index_select(0, &idx)?)
-            };
-            let outer = |a: &Tensor, b: &Tensor| -> Result<Tensor> {
-                Ok(a.f_unsqueeze(1)?
-                    .f_mul(&b.f_unsqueeze(0)?)?
-                    .f_flatten(0, 1)?
-                    .f_unsqueeze(1)?
-                    .f_to_kind(weight.kind())?)
-            };
-            let one_minus = |t: &Tensor| t.f_neg()?.f_add_scalar(1.0);
-            let (ndh, ndw) = (one_minus(&dh)?, one_minus(&dw)?);
-            let pe = corner(&h_lo, &w_lo)?
-                .f_mul(&outer(&ndh, &ndw)?)?
-                .f_add(&corner(&h_lo, &w_hi)?.f_mul(&outer(&ndh, &dw)?)?)?
-                .f_add(&corner(&h_hi, &w_lo)?.f_mul(&outer(&dh, &ndw)?)?)?
-                .f_add(&corner(&h_hi, &w_hi)?.f_mul(&outer(&dh, &dw)?)?)?;
-            let d = pe.size()[1];
-            let pe = pe
-                .f_repeat([t, 1])?
-                .f_view([t, h / m, m, w / m, m, d])?
-                .f_permute([0, 1, 3, 2, 4, 5])?
-                .f_reshape([t * h * w, d])?;
             per_image.push(pe);
         }
         Ok(Tensor::f_cat(&per_image, 0)?)
+    }
+
+    /// [`Self::position_embeddings`] of one image.
+    fn position_embedding(&self, [t, h, w]: GridThw) -> Result<Tensor> {
+        let side = self.config.grid_per_side();
+        let m = self.config.spatial_merge_size;
+        let weight = &self.pos_embed.weight;
+        // coordinates of each patch row / column on the table, and its 2 neighbours
+        let axis = |n: i64| -> Result<(Tensor, Tensor, Tensor)> {
+            let pos =
+                Tensor::f_linspace(0.0, (side - 1) as f64, n, (Kind::Float, weight.device()))?;
+            let lo = pos.f_to_kind(Kind::Int64)?;
+            let hi = lo.f_add_scalar(1)?.f_clamp_max(side - 1)?;
+            let frac = pos.f_sub(&lo)?;
+            Ok((lo, hi, frac))
+        };
+        let (h_lo, h_hi, dh) = axis(h)?;
+        let (w_lo, w_hi, dw) = axis(w)?;
+        let corner = |rows: &Tensor, cols: &Tensor| -> Result<Tensor> {
+            let idx = rows
+                .f_mul_scalar(side)?
+                .f_unsqueeze(1)?
+                .f_add(&cols.f_unsqueeze(0)?)?
+                .f_flatten(0, 1)?;
+            Ok(weight.f_index_select(0, &idx)?)
+        };
+        let outer = |a: &Tensor, b: &Tensor| -> Result<Tensor> {
+            Ok(a.f_unsqueeze(1)?
+                .f_mul(&b.f_unsqueeze(0)?)?
+                .f_flatten(0, 1)?
+                .f_unsqueeze(1)?
+                .f_to_kind(weight.kind())?)
+        };
+        let one_minus = |t: &Tensor| t.f_neg()?.f_add_scalar(1.0);
+        let (ndh, ndw) = (one_minus(&dh)?, one_minus(&dw)?);
+        let pe = corner(&h_lo, &w_lo)?
+            .f_mul(&outer(&ndh, &ndw)?)?
+            .f_add(&corner(&h_lo, &w_hi)?.f_mul(&outer(&ndh, &dw)?)?)?
+            .f_add(&corner(&h_hi, &w_lo)?.f_mul(&outer(&dh, &ndw)?)?)?
+            .f_add(&corner(&h_hi, &w_hi)?.f_mul(&outer(&dh, &dw)?)?)?;
+        let d = pe.size()[1];
+        let pe = pe
+            .f_repeat([t, 1])?
+            .f_view([t, h / m, m, w / m, m, d])?
+            .f_permute([0, 1, 3, 2, 4, 5])?
+            .f_reshape([t * h * w, d])?;
+        Ok(pe)
     }
 
     /// Cos/sin `[S, 1, head_dim]` (f32) of the 2-D rotary: the first half of the rotary width
