@@ -23,7 +23,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 64)]
     pub resolution: u32,
     /// Training steps per variant (2,200 keeps the default run under 20 minutes on 2 cores:
-    /// 19.7 min in session 12, 2,400 took 21.1; their scores differ within seed noise, README
+    /// 19.7 min measured, 2,400 took 21.1; their scores differ within seed noise, README
     /// "The demo").
     #[arg(long, default_value_t = 2200)]
     pub steps: u64,
