@@ -246,6 +246,8 @@ fn explanation_json(frame: &Frame, e: &Explanation, files: &[PathBuf]) -> serde_
             "parts_exact": {"state": c.parts[0], "location": c.parts[1], "action": c.parts[2]},
             "teacher_forced_correct": c.forced.correct, "teacher_forced_ce": c.forced_ce,
             "after_first_correct": c.after_first.correct,
+            "location_values": c.location.map(|n| n.values),
+            "location_abs_error_sum": c.location.map(|n| n.abs_sum),
         })),
         "depth": e.depth_scores,
         "files": files,
@@ -334,6 +336,8 @@ fn evaluate(
                 "window_tokens": c.window.tokens, "first_token": c.first_token(),
                 "teacher_forced_correct": c.forced.correct, "teacher_forced_ce": c.forced_ce,
                 "after_first_correct": c.after_first.correct,
+                "location_values": c.location.map(|n| n.values),
+                "location_abs_error_sum": c.location.map(|n| n.abs_sum),
             }));
         })?)
     } else {
@@ -391,9 +395,10 @@ fn evaluate(
         println!(
             "CoT over {} frames: token accuracy {:.4} (training window of {} tokens), exact match \
              {:.4}; whole CoT {:.4} / {:.4} ({} of {} longer than the window, mean {:.1} tokens); \
-             parts exact: State {:.4}, Location {:.4}, Action {:.4}; first token right {:.4}, \
-             token accuracy after the expert's first token {:.4}; teacher-forced token accuracy \
-             {:.4}, CE {:.4}",
+             parts exact: State {:.4}, Location {:.4}, Action {:.4}; Location numbers: same \
+             form {:.4}, mean |error| {:.4} m over {} values, within 0.01 m {:.4}; first token \
+             right {:.4}, token accuracy after the expert's first token {:.4}; teacher-forced \
+             token accuracy {:.4}, CE {:.4}",
             c.frames,
             c.token_accuracy,
             c.window_tokens,
@@ -406,6 +411,10 @@ fn evaluate(
             c.part_exact_match.state,
             c.part_exact_match.location,
             c.part_exact_match.action,
+            c.location_numbers.same_form,
+            c.location_numbers.mean_abs_error,
+            c.location_numbers.values,
+            c.location_numbers.within_step,
             c.first_token_accuracy,
             c.after_first_token_accuracy,
             c.teacher_forced_token_accuracy,

@@ -165,6 +165,12 @@ fn probe_and_explain_on_a_trained_checkpoint() {
         let v = summary["cot"][k].as_f64().unwrap();
         assert!((0.0..=1.0).contains(&v), "{k} = {v}");
     }
+    let location = &summary["cot"]["location_numbers"];
+    for k in ["same_form", "within_step"] {
+        let v = location[k].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&v), "location {k} = {v}");
+    }
+    assert!(location["mean_abs_error"].as_f64().unwrap() >= 0.0);
     assert_eq!(summary["per_frame"].as_array().unwrap().len(), 6);
     assert_eq!(summary["depth"]["frames"], 6);
     assert_eq!(summary["panels"].as_array().unwrap().len(), 1);

@@ -1,6 +1,7 @@
 //! Scoring a decoded linguistic CoT against the expert's: position-wise token accuracy over
 //! the expert's tokens, exact match of the whole sequence, and exact match of each of the three
-//! parts of the paper's CoT format (`State:` / `Location:` / `Action:`).
+//! parts of the paper's CoT format (`State:` / `Location:` / `Action:`), and how far the
+//! decoded Location's numbers (metres) are from the expert's when both read the same otherwise.
 
 use serde::Serialize;
 
@@ -54,6 +55,78 @@ pub fn part_matches(expected: &str, decoded: &str) -> [bool; 3] {
     [0, 1, 2].map(|k| e[k].is_some() && e[k] == d[k])
 }
 
+/// A text with every number replaced by `#`, and the numbers in order. A `-` right before a
+/// digit is a sign unless it follows a letter or digit (`sub-task` has no negative number).
+pub fn split_numbers(text: &str) -> (String, Vec<f64>) {
+    let chars: Vec<char> = text.chars().collect();
+    let (mut form, mut numbers) = (String::new(), Vec::new());
+    let mut i = 0;
+    while i < chars.len() {
+        let digit_at = |k: usize| chars.get(k).is_some_and(|c| c.is_ascii_digit());
+        let signed =
+            chars[i] == '-' && digit_at(i + 1) && (i == 0 || !chars[i - 1].is_ascii_alphanumeric());
+        if !(digit_at(i) || signed) {
+            form.push(chars[i]);
+            i += 1;
+            continue;
+        }
+        let start = i;
+        i += 1;
+        while i < chars.len() && (chars[i].is_ascii_digit() || (chars[i] == '.' && digit_at(i + 1)))
+        {
+            i += 1;
+        }
+        let literal: String = chars[start..i].iter().collect();
+        // digits with at most one '.' between digits always parse; keep the text if not
+        match literal.parse::<f64>() {
+            Ok(v) => {
+                form.push('#');
+                numbers.push(v);
+            }
+            Err(_) => form.push_str(&literal),
+        }
+    }
+    (form, numbers)
+}
+
+/// The decoded Location part's numbers against the expert's, over one frame.
+#[derive(Debug, Default, Clone, Copy, PartialEq)]
+pub struct NumberErrors {
+    /// Numbers compared, the sum of their absolute differences, and how many differ by at most
+    /// one step of the CoT's two printed decimals (0.01).
+    pub values: usize,
+    pub abs_sum: f64,
+    pub within_step: usize,
+}
+
+impl NumberErrors {
+    /// Mean absolute difference (0 when nothing was compared).
+    pub fn mean_abs_error(&self) -> f64 {
+        if self.values == 0 {
+            0.0
+        } else {
+            self.abs_sum / self.values as f64
+        }
+    }
+}
+
+/// Compares the Location parts when they read the same with every number masked (the same
+/// objects, relations and count of values); `None` when they do not or a part is missing.
+pub fn location_errors(expected: &str, decoded: &str) -> Option<NumberErrors> {
+    let (e, d) = (parts(expected)[1].clone()?, parts(decoded)[1].clone()?);
+    let ((e_form, e_num), (d_form, d_num)) = (split_numbers(&e), split_numbers(&d));
+    if e_form != d_form {
+        return None;
+    }
+    let diffs = e_num.iter().zip(&d_num).map(|(a, b)| (a - b).abs());
+    Some(NumberErrors {
+        values: e_num.len(),
+        abs_sum: diffs.clone().sum(),
+        // 1e-6 absorbs the binary representation of two-decimal values
+        within_step: diffs.filter(|&x| x <= 0.01 + 1e-6).count(),
+    })
+}
+
 /// One frame's decoded CoT against the expert's.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FrameCot {
@@ -65,6 +138,8 @@ pub struct FrameCot {
     pub truncated: bool,
     /// Decoded State / Location / Action text equal to the expert's.
     pub parts: [bool; 3],
+    /// The Location part's numbers, when the decoded Location reads like the expert's.
+    pub location: Option<NumberErrors>,
     /// Teacher-forced next-token argmax against the training target, and its mean CE.
     pub forced: IdScore,
     pub forced_ce: f64,
@@ -87,6 +162,7 @@ impl FrameCot {
             full: score_ids(full, greedy),
             truncated: full.len() > window.len(),
             parts: part_matches(expected, decoded),
+            location: location_errors(expected, decoded),
             forced: score_ids(window, forced.0),
             forced_ce: forced.1,
             after_first: score_ids(window, after_first),
@@ -111,6 +187,8 @@ pub struct CotTally {
     after_first: (usize, usize),
     parts: [usize; 3],
     parts_present: [usize; 3],
+    location_forms: usize,
+    location: NumberErrors,
     truncated: usize,
 }
 
@@ -133,6 +211,12 @@ impl CotTally {
         for (k, present) in parts(expected).iter().enumerate() {
             self.parts[k] += usize::from(f.parts[k]);
             self.parts_present[k] += usize::from(present.is_some());
+        }
+        if let Some(n) = f.location {
+            self.location_forms += 1;
+            self.location.values += n.values;
+            self.location.abs_sum += n.abs_sum;
+            self.location.within_step += n.within_step;
         }
     }
 
@@ -160,6 +244,12 @@ impl CotTally {
                 location: ratio(self.parts[1], self.parts_present[1]),
                 action: ratio(self.parts[2], self.parts_present[2]),
             },
+            location_numbers: LocationNumbers {
+                same_form: ratio(self.location_forms, self.parts_present[1]),
+                values: self.location.values,
+                mean_abs_error: self.location.mean_abs_error(),
+                within_step: ratio(self.location.within_step, self.location.values),
+            },
         }
     }
 }
@@ -169,6 +259,19 @@ pub struct PartMatch {
     pub state: f64,
     pub location: f64,
     pub action: f64,
+}
+
+/// The decoded Location's numbers over the frames where it reads like the expert's.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LocationNumbers {
+    /// Share of frames (with an expert Location) whose decoded Location equals the expert's
+    /// with every number masked.
+    pub same_form: f64,
+    /// Numbers compared on those frames, their mean absolute difference (metres: every
+    /// Location number is a coordinate or a distance) and the share within 0.01.
+    pub values: usize,
+    pub mean_abs_error: f64,
+    pub within_step: f64,
 }
 
 /// CoT decoding quality over a set of frames.
@@ -198,6 +301,7 @@ pub struct CotSummary {
     pub frames_truncated: usize,
     /// Decoded part text equal to the expert's (over frames whose expert CoT has the part).
     pub part_exact_match: PartMatch,
+    pub location_numbers: LocationNumbers,
 }
 
 #[cfg(test)]
@@ -232,6 +336,29 @@ mod tests {
         let cut = &COT[..COT.find("Action").unwrap() + 12];
         assert_eq!(parts(cut)[2].as_deref(), Some("move"));
         assert_eq!(parts("no format")[0], None);
+    }
+
+    #[test]
+    fn numbers_are_masked_with_their_signs() {
+        let (form, nums) = split_numbers("sub-task 1/2 at (-0.19, 0.18), 0.22 m; x-1 -.5");
+        assert_eq!(form, "sub-task #/# at (#, #), # m; x-# -.#");
+        assert_eq!(nums, vec![1.0, 2.0, -0.19, 0.18, 0.22, 1.0, 5.0]);
+        assert_eq!(split_numbers("3."), ("#.".to_owned(), vec![3.0]));
+    }
+
+    #[test]
+    fn location_errors_need_the_same_form() {
+        let off = COT.replace("0.22, 0.04", "0.25, 0.05");
+        let n = location_errors(COT, &off).unwrap();
+        assert_eq!((n.values, n.within_step), (6, 5));
+        assert!((n.abs_sum - 0.04).abs() < 1e-9);
+        assert_eq!(location_errors(COT, COT).unwrap().abs_sum, 0.0);
+        assert_eq!(
+            location_errors(COT, &COT.replace("bowl at", "plate at")),
+            None
+        );
+        assert_eq!(location_errors(COT, &COT.replace(", 0.24)", ")")), None);
+        assert_eq!(location_errors(COT, "<think>State: x.</think>"), None);
     }
 
     #[test]
@@ -271,5 +398,10 @@ mod tests {
         assert!((s.teacher_forced_ce - 1.0).abs() < 1e-12);
         assert_eq!(s.first_token_accuracy, 0.5);
         assert!((s.after_first_token_accuracy - 0.75).abs() < 1e-12);
+        // location: frame 1 exact (6 numbers, 0 error), frame 2 one number 0.01 off
+        let l = &s.location_numbers;
+        assert_eq!((l.same_form, l.values), (1.0, 12));
+        assert!((l.mean_abs_error - 0.01 / 12.0).abs() < 1e-9);
+        assert_eq!(l.within_step, 1.0);
     }
 }

@@ -284,6 +284,14 @@ pub fn write_page(
             c.forced.correct,
             c.forced.tokens
         ));
+        if let Some(n) = c.location {
+            numbers.push(format!(
+                "LOCATION NUMBERS MEAN |ERROR| {:.3} M ({} OF {} WITHIN 0.01 M)",
+                n.mean_abs_error(),
+                n.within_step,
+                n.values
+            ));
+        }
     }
     if let Some(s) = &e.depth_scores {
         numbers.push(format!(
@@ -360,6 +368,21 @@ pub fn write_page(
             pct(c.forced.correct, c.forced.tokens),
             c.forced_ce
         );
+        let _ = match c.location {
+            Some(n) => writeln!(
+                md,
+                "Location numbers (metres), decoded against the expert's: mean |error| {:.3} m \
+                 over {} values, {} within 0.01 m.\n",
+                n.mean_abs_error(),
+                n.values,
+                n.within_step
+            ),
+            None => writeln!(
+                md,
+                "Location numbers: not compared (a Location part is missing, or the decoded one \
+                 names other objects, relations or counts of values than the expert's).\n"
+            ),
+        };
     }
     if e.probe_depth.is_some() {
         let _ = writeln!(md, "## Depth probe\n");
