@@ -22,8 +22,16 @@ python_with_torch() {
   local venv="$root/.venv"
   if ! "$venv/bin/python" -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '$torch_version')" 2>/dev/null; then
     echo "x: installing torch==$torch_version into $venv (one time, ~4.6 GB)" >&2
+    # pip needs the installed size plus room to unpack the wheels; say so before it fails half-way.
+    local free_gb
+    free_gb=$(df -Pk "$root" | awk 'NR == 2 { printf "%d", $4 / 1048576 }')
+    if ((free_gb < 6)); then
+      echo "x: only ${free_gb} GB free on the disk holding $root; installing torch needs about 6 GB" >&2
+      exit 1
+    fi
     python3 -m venv "$venv"
-    "$venv/bin/python" -m pip install -q --disable-pip-version-check "torch==$torch_version" >&2
+    # No pip cache: it would keep a second copy of the ~3 GB of wheels.
+    "$venv/bin/python" -m pip install -q --no-cache-dir --disable-pip-version-check "torch==$torch_version" >&2
   fi
   echo "$venv/bin/python"
 }
