@@ -100,8 +100,23 @@ fn row_label(mode: CotMode) -> &'static str {
 /// Success rate per suite and overall (the mean over suites), from an in-process evaluation
 /// or from a child's `sim eval --json` line.
 struct Rates {
-    suites: Vec<(String, f64)>,
+    suites: Vec<SuiteRate>,
     overall: f64,
+}
+
+/// One suite's success rate, and the episodes solved and run that it comes from.
+struct SuiteRate {
+    name: String,
+    rate: f64,
+    solved: usize,
+    episodes: usize,
+}
+
+impl SuiteRate {
+    /// The 95 % Wilson interval of the rate.
+    fn interval(&self) -> (f64, f64) {
+        sim::wilson_interval(self.solved, self.episodes, sim::Z_95)
+    }
 }
 
 impl Rates {
@@ -110,30 +125,45 @@ impl Rates {
             suites: report
                 .suites
                 .iter()
-                .map(|s| (s.suite.name().to_string(), f64::from(s.success_rate)))
+                .map(|s| SuiteRate {
+                    name: s.suite.name().to_string(),
+                    rate: f64::from(s.success_rate),
+                    solved: s.successes,
+                    episodes: s.episodes,
+                })
                 .collect(),
             overall: f64::from(report.overall),
         }
     }
 
-    /// `{"suites": {"<suite>": {"success_rate": r, ...}}, "overall": r}` as `sim eval` prints it.
+    /// `{"suites": {"<suite>": {"success_rate": r, "episodes": n}}, "overall": r}` as `sim
+    /// eval` prints it.
     fn from_summary(v: &serde_json::Value) -> Result<Self> {
         let mut suites = v["suites"]
             .as_object()
             .context("no `suites` in the evaluation summary")?
             .iter()
             .map(|(name, s)| {
-                let r = s["success_rate"]
+                let rate = s["success_rate"]
                     .as_f64()
                     .with_context(|| format!("no success_rate for suite {name}"))?;
-                Ok((name.clone(), r))
+                let episodes = s["episodes"]
+                    .as_u64()
+                    .with_context(|| format!("no episode count for suite {name}"))?;
+                Ok(SuiteRate {
+                    name: name.clone(),
+                    rate,
+                    // the summary has the rate only; k / n for n ≤ a few hundred rounds back to k
+                    solved: (rate * episodes as f64).round() as usize,
+                    episodes: episodes as usize,
+                })
             })
             .collect::<Result<Vec<_>>>()?;
         let overall = v["overall"]
             .as_f64()
             .context("no `overall` in the summary")?;
         let order = |n: &str| sim::Suite::ALL.iter().position(|s| s.name() == n);
-        suites.sort_by_key(|(n, _)| order(n));
+        suites.sort_by_key(|s| order(&s.name));
         Ok(Rates { suites, overall })
     }
 
@@ -142,7 +172,7 @@ impl Rates {
         let suites: serde_json::Map<String, serde_json::Value> = self
             .suites
             .iter()
-            .map(|(n, r)| (n.clone(), (*r).into()))
+            .map(|s| (s.name.clone(), s.rate.into()))
             .collect();
         serde_json::json!({"suites": suites, "overall": self.overall})
     }
@@ -324,7 +354,14 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         args.seed
     );
     let (expert, random) = (Rates::of(&expert), Rates::of(&random));
-    print!("{}", table(&results, &expert, &random));
+    let mut rows = vec![("scripted expert", &expert), ("random", &random)];
+    rows.extend(results.iter().map(|(m, r)| (row_label(*m), r)));
+    print!("{}", table(&rows));
+    println!("\nEpisodes solved, and the success rate's 95 % interval (Wilson, %):\n");
+    print!("{}", interval_table(&rows));
+    for (mode, r) in &results {
+        println!("{}", versus_random(row_label(*mode), r, &random));
+    }
     println!(
         "\nreports in {}/report-*; wall time {:.1} min",
         args.out.display(),
@@ -348,27 +385,89 @@ pub fn run(args: &DemoArgs) -> Result<()> {
 }
 
 /// The paper's Table 4 layout: one row per policy, one column per suite, then the average.
-fn table(results: &[(CotMode, Rates)], expert: &Rates, random: &Rates) -> String {
-    let mut s = String::from("| method |");
-    for (name, _) in &expert.suites {
-        s += &format!(" {name} |");
-    }
-    s += " avg |\n|---|";
-    s += &"---:|".repeat(expert.suites.len() + 1);
-    s += "\n";
-    let mut row = |label: &str, r: &Rates| {
+fn table(rows: &[(&str, &Rates)]) -> String {
+    let mut s = header(rows, true);
+    for (label, r) in rows {
         s += &format!("| {label} |");
-        for (_, rate) in &r.suites {
-            s += &format!(" {:.1} |", 100.0 * rate);
+        for suite in &r.suites {
+            s += &format!(" {:.1} |", 100.0 * suite.rate);
         }
         s += &format!(" {:.1} |\n", 100.0 * r.overall);
-    };
-    row("scripted expert", expert);
-    row("random", random);
-    for (mode, r) in results {
-        row(row_label(*mode), r);
     }
     s
+}
+
+/// Episodes solved of those run, and the rate's 95 % interval, per suite: how far apart two
+/// rows really are on 30–35 episodes.
+fn interval_table(rows: &[(&str, &Rates)]) -> String {
+    let mut s = header(rows, false);
+    for (label, r) in rows {
+        s += &format!("| {label} |");
+        for suite in &r.suites {
+            let (lo, hi) = suite.interval();
+            s += &format!(
+                " {}/{} ({:.1}–{:.1}) |",
+                suite.solved,
+                suite.episodes,
+                100.0 * lo,
+                100.0 * hi
+            );
+        }
+        s += "\n";
+    }
+    s
+}
+
+/// A markdown header with the first row's suites as columns (and an average column).
+fn header(rows: &[(&str, &Rates)], with_avg: bool) -> String {
+    let suites = rows
+        .first()
+        .map(|(_, r)| r.suites.as_slice())
+        .unwrap_or(&[]);
+    let mut s = String::from("| method |");
+    for suite in suites {
+        s += &format!(" {} |", suite.name);
+    }
+    if with_avg {
+        s += " avg |";
+    }
+    s += "\n|---|";
+    s += &"---:|".repeat(suites.len() + with_avg as usize);
+    s + "\n"
+}
+
+/// Whether a trained variant is above random on each suite: the one-sided Fisher exact test's
+/// p per suite, and the suites where it is below 0.05.
+fn versus_random(label: &str, r: &Rates, random: &Rates) -> String {
+    let mut ps = Vec::new();
+    let (mut above, mut not) = (Vec::new(), Vec::new());
+    for (suite, base) in r.suites.iter().zip(&random.suites) {
+        let p = sim::fisher_greater(suite.solved, suite.episodes, base.solved, base.episodes);
+        let shown = if p < 0.001 {
+            "< 0.001".to_string()
+        } else {
+            format!("{p:.3}")
+        };
+        ps.push(format!("{} {shown}", suite.name));
+        if p < 0.05 {
+            above.push(suite.name.as_str());
+        } else {
+            not.push(suite.name.as_str());
+        }
+    }
+    let list = |v: &[&str]| {
+        if v.is_empty() {
+            "none".to_string()
+        } else {
+            v.join(", ")
+        }
+    };
+    format!(
+        "{label} against random, one-sided Fisher exact p: {}; above it at p < 0.05 on {}, not on {}",
+        ps.join(", "),
+        list(&above),
+        list(&not)
+    )
 }
 
 /// One variant as `dualcot train` then `dualcot sim eval --json` child processes on one thread
@@ -430,4 +529,54 @@ fn variant_in_children(
     let rates = Rates::from_summary(&summary)?;
     println!("      cot = {name}: {:.1} % overall", 100.0 * rates.overall);
     Ok(rates)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rates(solved: &[(&str, usize, usize)]) -> Rates {
+        let suites: Vec<SuiteRate> = solved
+            .iter()
+            .map(|&(name, k, n)| SuiteRate {
+                name: name.into(),
+                rate: k as f64 / n as f64,
+                solved: k,
+                episodes: n,
+            })
+            .collect();
+        let overall = suites.iter().map(|s| s.rate).sum::<f64>() / suites.len() as f64;
+        Rates { suites, overall }
+    }
+
+    #[test]
+    fn a_few_solved_episodes_are_not_clearly_above_random() {
+        let random = rates(&[("spatial", 0, 30), ("long", 0, 30)]);
+        // 19 of 30 is far above 0 of 30; 3 of 30 is not (p 0.12), 12 of 120 against 0 of 120 is
+        let trained = rates(&[("spatial", 19, 30), ("long", 3, 30)]);
+        assert_eq!(
+            versus_random("both", &trained, &random),
+            "both against random, one-sided Fisher exact p: spatial < 0.001, long 0.119; above it \
+             at p < 0.05 on spatial, not on long"
+        );
+        let more = rates(&[("spatial", 19, 30), ("long", 12, 120)]);
+        let random120 = rates(&[("spatial", 0, 30), ("long", 0, 120)]);
+        assert!(versus_random("both", &more, &random120).ends_with("on spatial, long, not on none"));
+    }
+
+    #[test]
+    fn the_interval_table_prints_counts_and_bounds() {
+        let random = rates(&[("spatial", 0, 30), ("long", 0, 30)]);
+        let trained = rates(&[("spatial", 19, 30), ("long", 3, 30)]);
+        let t = interval_table(&[("random", &random), ("DualCoT (both)", &trained)]);
+        let lines: Vec<&str> = t.lines().collect();
+        assert_eq!(lines[0], "| method | spatial | long |");
+        assert_eq!(lines[1], "|---|---:|---:|");
+        assert_eq!(lines[2], "| random | 0/30 (0.0–11.4) | 0/30 (0.0–11.4) |");
+        assert_eq!(
+            lines[3],
+            "| DualCoT (both) | 19/30 (45.5–78.1) | 3/30 (3.5–25.6) |"
+        );
+        assert!(table(&[("random", &random)]).starts_with("| method | spatial | long | avg |"));
+    }
 }

@@ -39,6 +39,14 @@ fn demo_ablation_smoke_prints_the_documented_json() {
         String::from_utf8_lossy(&output.stderr)
     );
     assert!(stdout.contains("| method |"), "no table in:\n{stdout}");
+    assert!(
+        stdout.contains("95 % interval") && stdout.contains("| random | 0/"),
+        "no interval table in:\n{stdout}"
+    );
+    assert!(
+        stdout.contains("DualCoT (both) against random, one-sided Fisher exact p: spatial "),
+        "no comparison with random in:\n{stdout}"
+    );
     let last = stdout.lines().last().expect("demo printed nothing");
     let json: serde_json::Value = serde_json::from_str(last).expect("last line is JSON");
     let suites = ["spatial", "object", "goal", "long"];

@@ -21,6 +21,7 @@ pub mod policy;
 pub mod render;
 pub mod report;
 pub mod rng;
+pub mod stats;
 pub mod task;
 pub mod world;
 
@@ -32,6 +33,7 @@ pub use grasps::{Closing, GraspLog, GraspSummary, Held};
 pub use policy::{make_policy, ExpertPolicy, NoopPolicy, Observation, Policy, RandomPolicy};
 pub use render::{DepthImage, Renderer, RgbImage, View, Views};
 pub use report::write_report;
+pub use stats::{fisher_greater, wilson_interval, Z_95};
 pub use task::{Goal, Relation, Suite, Task, INIT_STATES};
 pub use world::{Action, World};
 
