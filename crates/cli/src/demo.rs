@@ -359,6 +359,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     print!("{}", table(&rows));
     println!("\nEpisodes solved, and the success rate's 95 % interval (Wilson, %):\n");
     print!("{}", interval_table(&rows));
+    // a blank line ends the markdown table
+    println!();
     for (mode, r) in &results {
         println!("{}", versus_random(row_label(*mode), r, &random));
     }
