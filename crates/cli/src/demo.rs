@@ -567,6 +567,52 @@ mod tests {
     }
 
     #[test]
+    fn a_childs_summary_gives_back_the_episode_counts() {
+        // what `sim eval --json` prints for the `--jobs` children, read back by the demo
+        let suite = |suite, successes, episodes: usize| sim::SuiteResult {
+            suite,
+            tasks: Vec::new(),
+            episodes,
+            successes,
+            success_rate: successes as f32 / episodes as f32,
+            mean_steps: 0.0,
+            max_steps: 160,
+            subtasks_done: 0.0,
+            grasps: Default::default(),
+            agreement: Default::default(),
+        };
+        let report = sim::EvalReport {
+            policy: "test".into(),
+            seed: 0,
+            replan: 2,
+            batch: 64,
+            suites: vec![
+                suite(sim::Suite::Spatial, 19, 30),
+                suite(sim::Suite::Object, 23, 35),
+                suite(sim::Suite::Goal, 19, 35),
+                suite(sim::Suite::Long, 3, 30),
+            ],
+            episodes: Vec::new(),
+            overall: 0.483,
+            rollouts: Vec::new(),
+        };
+        let direct = Rates::of(&report);
+        let read = Rates::from_summary(&report.summary_json()).unwrap();
+        let counts = |r: &Rates| -> Vec<(String, usize, usize)> {
+            r.suites
+                .iter()
+                .map(|s| (s.name.clone(), s.solved, s.episodes))
+                .collect()
+        };
+        assert_eq!(counts(&read), counts(&direct));
+        assert_eq!(read.suites[3].name, "long");
+        let no_count =
+            serde_json::json!({"suites": {"long": {"success_rate": 0.1}}, "overall": 0.1});
+        let err = Rates::from_summary(&no_count).err().unwrap().to_string();
+        assert!(err.contains("no episode count for suite long"), "{err}");
+    }
+
+    #[test]
     fn the_interval_table_prints_counts_and_bounds() {
         let random = rates(&[("spatial", 0, 30), ("long", 0, 30)]);
         let trained = rates(&[("spatial", 19, 30), ("long", 3, 30)]);
