@@ -98,7 +98,7 @@ fn row_label(mode: CotMode) -> &'static str {
 }
 
 /// Success rate per suite and overall (the mean over suites), from an in-process evaluation
-/// or from a child's `sim eval --json` line.
+/// or from the report a `sim eval` child wrote.
 struct Rates {
     suites: Vec<SuiteRate>,
     overall: f64,
@@ -134,37 +134,6 @@ impl Rates {
                 .collect(),
             overall: f64::from(report.overall),
         }
-    }
-
-    /// `{"suites": {"<suite>": {"success_rate": r, "episodes": n}}, "overall": r}` as `sim
-    /// eval` prints it.
-    fn from_summary(v: &serde_json::Value) -> Result<Self> {
-        let mut suites = v["suites"]
-            .as_object()
-            .context("no `suites` in the evaluation summary")?
-            .iter()
-            .map(|(name, s)| {
-                let rate = s["success_rate"]
-                    .as_f64()
-                    .with_context(|| format!("no success_rate for suite {name}"))?;
-                let episodes = s["episodes"]
-                    .as_u64()
-                    .with_context(|| format!("no episode count for suite {name}"))?;
-                Ok(SuiteRate {
-                    name: name.clone(),
-                    rate,
-                    // the summary has the rate only; k / n for n ≤ a few hundred rounds back to k
-                    solved: (rate * episodes as f64).round() as usize,
-                    episodes: episodes as usize,
-                })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let overall = v["overall"]
-            .as_f64()
-            .context("no `overall` in the summary")?;
-        let order = |n: &str| sim::Suite::ALL.iter().position(|s| s.name() == n);
-        suites.sort_by_key(|s| order(&s.name));
-        Ok(Rates { suites, overall })
     }
 
     /// `{"suites": {"<suite>": rate}, "overall": rate}`.
@@ -512,7 +481,7 @@ fn variant_in_children(
         stdout.lines().last().unwrap_or("trained")
     );
     let mut eval = std::process::Command::new(exe);
-    eval.args(["sim", "eval", "--json", "--policy"])
+    eval.args(["sim", "eval", "--policy"])
         .arg(args.out.join(format!("train-{name}")))
         .args(["--episodes", &args.eval_episodes.to_string()])
         .args(["--seed", &eval_seed.to_string()])
@@ -524,11 +493,18 @@ fn variant_in_children(
     if let Some(m) = args.eval_max_steps {
         eval.args(["--max-steps", &m.to_string()]);
     }
-    let stdout = run("eval", &mut eval)?;
-    let last = stdout.lines().last().unwrap_or_default();
-    let summary: serde_json::Value = serde_json::from_str(last)
-        .with_context(|| format!("cot = {name}: the evaluation printed no JSON summary"))?;
-    let rates = Rates::from_summary(&summary)?;
+    run("eval", &mut eval)?;
+    // the full report, not the printed summary: it has the episode counts the intervals need
+    let path = args.out.join(format!("report-{name}/report.json"));
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("cot = {name}: reading the evaluation's {}", path.display()))?;
+    let report: sim::EvalReport = serde_json::from_str(&text).with_context(|| {
+        format!(
+            "cot = {name}: {} is not an evaluation report",
+            path.display()
+        )
+    })?;
+    let rates = Rates::of(&report);
     println!("      cot = {name}: {:.1} % overall", 100.0 * rates.overall);
     Ok(rates)
 }
@@ -564,52 +540,6 @@ mod tests {
         let more = rates(&[("spatial", 19, 30), ("long", 12, 120)]);
         let random120 = rates(&[("spatial", 0, 30), ("long", 0, 120)]);
         assert!(versus_random("both", &more, &random120).ends_with("on spatial, long, not on none"));
-    }
-
-    #[test]
-    fn a_childs_summary_gives_back_the_episode_counts() {
-        // what `sim eval --json` prints for the `--jobs` children, read back by the demo
-        let suite = |suite, successes, episodes: usize| sim::SuiteResult {
-            suite,
-            tasks: Vec::new(),
-            episodes,
-            successes,
-            success_rate: successes as f32 / episodes as f32,
-            mean_steps: 0.0,
-            max_steps: 160,
-            subtasks_done: 0.0,
-            grasps: Default::default(),
-            agreement: Default::default(),
-        };
-        let report = sim::EvalReport {
-            policy: "test".into(),
-            seed: 0,
-            replan: 2,
-            batch: 64,
-            suites: vec![
-                suite(sim::Suite::Spatial, 19, 30),
-                suite(sim::Suite::Object, 23, 35),
-                suite(sim::Suite::Goal, 19, 35),
-                suite(sim::Suite::Long, 3, 30),
-            ],
-            episodes: Vec::new(),
-            overall: 0.483,
-            rollouts: Vec::new(),
-        };
-        let direct = Rates::of(&report);
-        let read = Rates::from_summary(&report.summary_json()).unwrap();
-        let counts = |r: &Rates| -> Vec<(String, usize, usize)> {
-            r.suites
-                .iter()
-                .map(|s| (s.name.clone(), s.solved, s.episodes))
-                .collect()
-        };
-        assert_eq!(counts(&read), counts(&direct));
-        assert_eq!(read.suites[3].name, "long");
-        let no_count =
-            serde_json::json!({"suites": {"long": {"success_rate": 0.1}}, "overall": 0.1});
-        let err = Rates::from_summary(&no_count).err().unwrap().to_string();
-        assert!(err.contains("no episode count for suite long"), "{err}");
     }
 
     #[test]

@@ -1,17 +1,20 @@
-//! `dualcot demo --ablation --json` end to end at smoke sizes: every stage runs (record, aux LM
-//! pretraining, four trainings, closed-loop evaluation) and the last line is the documented
-//! JSON object with a loadable checkpoint for cot = both.
+//! `dualcot demo --json` end to end at smoke sizes: every stage runs (record, aux LM
+//! pretraining, training, closed-loop evaluation) and the last line is the documented JSON
+//! object with a loadable checkpoint for cot = both; with `--ablation` in this process, and with
+//! `--jobs 2` in `train` / `sim eval` child processes.
 
 mod common;
 
 use common::{dualcot, tmp};
+use std::path::Path;
 
-#[test]
-fn demo_ablation_smoke_prints_the_documented_json() {
-    let out = tmp("demo-smoke");
+/// Runs `dualcot demo --json` at smoke sizes with `extra` arguments; returns its stdout after
+/// checking the tables it prints.
+fn smoke_demo(out: &Path, extra: &[&str]) -> String {
     let output = dualcot()
-        .args(["demo", "--ablation", "--json", "--out"])
-        .arg(&out)
+        .args(["demo", "--json", "--out"])
+        .arg(out)
+        .args(extra)
         .args([
             "--episodes-per-task",
             "1",
@@ -38,7 +41,12 @@ fn demo_ablation_smoke_prints_the_documented_json() {
         "demo failed:\n{stdout}\n{}",
         String::from_utf8_lossy(&output.stderr)
     );
-    assert!(stdout.contains("| method |"), "no table in:\n{stdout}");
+    // the success table and the interval table each have the trained row
+    assert_eq!(
+        stdout.matches("\n| DualCoT (both) | ").count(),
+        2,
+        "no success and interval tables in:\n{stdout}"
+    );
     assert!(
         stdout.contains("95 % interval") && stdout.contains("| random | 0/"),
         "no interval table in:\n{stdout}"
@@ -47,6 +55,12 @@ fn demo_ablation_smoke_prints_the_documented_json() {
         stdout.contains("DualCoT (both) against random, one-sided Fisher exact p: spatial "),
         "no comparison with random in:\n{stdout}"
     );
+    stdout.into_owned()
+}
+
+/// The last line's JSON, each listed variant's and the baselines' rates checked, and the cot =
+/// both checkpoint's weights present.
+fn check_json(stdout: &str, modes: &[&str]) {
     let last = stdout.lines().last().expect("demo printed nothing");
     let json: serde_json::Value = serde_json::from_str(last).expect("last line is JSON");
     let suites = ["spatial", "object", "goal", "long"];
@@ -60,7 +74,7 @@ fn demo_ablation_smoke_prints_the_documented_json() {
         let overall = v["overall"].as_f64().expect("overall");
         assert!((0.0..=1.0).contains(&overall));
     };
-    for mode in ["none", "visual", "linguistic", "both"] {
+    for mode in modes {
         check(&json["variants"][mode], mode);
     }
     check(&json["expert"], "expert");
@@ -72,7 +86,29 @@ fn demo_ablation_smoke_prints_the_documented_json() {
         "no policy weights in the checkpoint {}",
         ckpt.display()
     );
-    for mode in ["none", "visual", "linguistic", "both"] {
+}
+
+#[test]
+fn demo_ablation_smoke_prints_the_documented_json() {
+    let out = tmp("demo-smoke");
+    let stdout = smoke_demo(&out, &["--ablation"]);
+    let modes = ["none", "visual", "linguistic", "both"];
+    check_json(&stdout, &modes);
+    for mode in modes {
         assert!(out.join(format!("report-{mode}/report.md")).is_file());
     }
+}
+
+#[test]
+fn demo_in_child_processes_reads_their_reports() {
+    // the variant trains and evaluates in `dualcot train` / `sim eval` children, and the
+    // intervals come from the report the evaluation child wrote
+    let out = tmp("demo-smoke-jobs");
+    let stdout = smoke_demo(&out, &["--jobs", "2"]);
+    assert!(
+        stdout.contains("child processes"),
+        "no child processes in:\n{stdout}"
+    );
+    check_json(&stdout, &["both"]);
+    assert!(out.join("report-both/report.json").is_file());
 }
