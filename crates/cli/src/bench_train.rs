@@ -1,5 +1,6 @@
 //! `dualcot bench train`: training throughput (ms/step, samples/s) of a preset config on a
-//! recorded dataset, with the teacher-feature cache off and on, alternating in the same run.
+//! recorded dataset, with the teacher-feature cache off and on and, with `--data-parallel
+//! 1,2`, one copy of the policy against two on as many threads, alternating in the same run.
 //! Each step's time is what `dualcot train` logs as `step_ms` (loading + batching + the step);
 //! `batch_ms` is the batching part on the training thread, where the live teacher runs.
 
@@ -29,8 +30,13 @@ pub struct TrainBenchArgs {
     rounds: usize,
     /// CPU threads for libtorch. One by default: on a shared machine, a libtorch thread that
     /// gets descheduled stalls the others at every barrier and the step times scatter by 10x.
+    /// Runs with `optim.data_parallel` > 1 use one thread per copy instead.
     #[arg(long, default_value_t = 1)]
     threads: i32,
+    /// `optim.data_parallel` values to time against each other (e.g. `1,2`); the first is the
+    /// baseline of the printed ratios. Default: the config's.
+    #[arg(long, value_delimiter = ',')]
+    data_parallel: Vec<usize>,
     #[arg(long, default_value = "cpu")]
     device: String,
     /// More config overrides, as `dualcot train --set`.
@@ -69,15 +75,32 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
         }
     };
     let frames = data::dataset::LeRobotDataset::open(&dataset)?.len();
-    // [mode][step_ms, batch_ms]
-    let mut times: [[Vec<f64>; 2]; 2] = Default::default();
+    let copies = if args.data_parallel.is_empty() {
+        vec![
+            TrainConfig::load(&args.config, &args.overrides)?
+                .optim
+                .data_parallel,
+        ]
+    } else {
+        args.data_parallel.clone()
+    };
+    // [copies][cache off, on][step_ms, batch_ms]
+    let mut times: Vec<[[Vec<f64>; 2]; 2]> = vec![Default::default(); copies.len()];
     let mut cache_build: Option<train::teacher_cache::CacheStatus> = None;
     for round in 0..args.rounds {
-        // alternate which mode goes first, so warm-up effects do not favour one
-        let order = if round % 2 == 0 { [0, 1] } else { [1, 0] };
-        for mode in order {
+        // alternate which setting goes first, so warm-up effects do not favour one
+        let mut runs: Vec<(usize, usize)> =
+            (0..copies.len()).flat_map(|c| [(c, 0), (c, 1)]).collect();
+        if round % 2 == 1 {
+            runs.reverse();
+        }
+        for (c, mode) in runs {
             let cached = mode == 1;
-            let out = scratch.join(format!("run-{round}-{}", if cached { "on" } else { "off" }));
+            let out = scratch.join(format!(
+                "run-{round}-{}-{}",
+                copies[c],
+                if cached { "on" } else { "off" }
+            ));
             let mut sets = vec![
                 format!("data.dataset={}", dataset.display()),
                 format!("output.dir={}", out.display()),
@@ -90,6 +113,7 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
                 format!("data.teacher_cache_dir={}", scratch.join("cache").display()),
             ];
             sets.extend(args.overrides.iter().cloned());
+            sets.push(format!("optim.data_parallel={}", copies[c]));
             let cfg = TrainConfig::load(&args.config, &sets)?;
             if cached && cfg.model.teacher.is_none() {
                 bail!(
@@ -103,16 +127,21 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
             }
             let records = train::metrics::MetricsLog::read(&out.join(train::run::METRICS_FILE))?;
             for (k, field) in ["step_ms", "batch_ms"].into_iter().enumerate() {
-                times[mode][k].extend(per_step(&records, field, args.warmup));
+                times[c][mode][k].extend(per_step(&records, field, args.warmup));
             }
         }
     }
-    let [[off, off_batch], [on, on_batch]] = times.map(|m| m.map(Timings::from_samples));
+    // [copies][cache off, on] -> (step, batching)
+    let timings: Vec<[(Timings, Timings); 2]> = times
+        .into_iter()
+        .map(|m| m.map(|[step, batch]| (Timings::from_samples(step), Timings::from_samples(batch))))
+        .collect();
     let samples_per_s = |t: &Timings| args.batch_size as f64 * 1e3 / t.median_ms;
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     println!(
         "training throughput: {}, batch {}, {} timed steps after {} warm-up per run, {} round(s); \
-         dataset {} ({frames} frames); {device:?}, {} libtorch threads, {cores} cores",
+         dataset {} ({frames} frames); {device:?}, {} libtorch threads (1 per copy when \
+         optim.data_parallel > 1), {cores} cores",
         args.config.display(),
         args.batch_size,
         args.steps,
@@ -122,27 +151,44 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
         args.threads
     );
     println!(
-        "| teacher cache | median ms/step | p10 | p90 | samples/s | batching ms/step | steps |"
+        "| data parallel | teacher cache | median ms/step | p10 | p90 | samples/s | batching ms/step | steps |"
     );
-    println!("|---|---|---|---|---|---|---|");
-    for (label, t, b) in [("off", &off, &off_batch), ("on", &on, &on_batch)] {
+    println!("|---|---|---|---|---|---|---|---|");
+    for (c, modes) in timings.iter().enumerate() {
+        for (label, (t, b)) in ["off", "on"].iter().zip(modes) {
+            println!(
+                "| {} | {label} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} | {} |",
+                copies[c],
+                t.median_ms,
+                t.p10_ms,
+                t.p90_ms,
+                samples_per_s(t),
+                b.median_ms,
+                t.runs
+            );
+        }
+    }
+    let ratio = |a: &Timings, b: &Timings| samples_per_s(a) / samples_per_s(b);
+    for (c, [(off, off_batch), (on, on_batch)]) in timings.iter().enumerate() {
         println!(
-            "| {label} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2} | {} |",
-            t.median_ms,
-            t.p10_ms,
-            t.p90_ms,
-            samples_per_s(t),
-            b.median_ms,
-            t.runs
+            "data parallel {}: cache on / off: {:.3}x samples/s; saved per step (medians): {:.1} ms \
+             of the step, {:.2} ms of the batching (images, tokens, teacher features on the \
+             training thread)",
+            copies[c],
+            ratio(on, off),
+            off.median_ms - on.median_ms,
+            off_batch.median_ms - on_batch.median_ms
         );
     }
-    let ratio = samples_per_s(&on) / samples_per_s(&off);
-    println!(
-        "cache on / off: {ratio:.3}x samples/s; saved per step (medians): {:.1} ms of the step, \
-         {:.2} ms of the batching (images, tokens, teacher features on the training thread)",
-        off.median_ms - on.median_ms,
-        off_batch.median_ms - on_batch.median_ms
-    );
+    for c in 1..copies.len() {
+        println!(
+            "data parallel {} / {}: {:.3}x samples/s with the cache off, {:.3}x with it on",
+            copies[c],
+            copies[0],
+            ratio(&timings[c][0].0, &timings[0][0].0),
+            ratio(&timings[c][1].0, &timings[0][1].0)
+        );
+    }
     if let Some(c) = &cache_build {
         let bytes = std::fs::metadata(&c.path).map_or(0, |m| m.len());
         println!(
@@ -153,6 +199,26 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
         );
     }
     if args.json {
+        let [(off, off_batch), (on, on_batch)] = &timings[0];
+        let rows: Vec<serde_json::Value> = timings
+            .iter()
+            .enumerate()
+            .flat_map(|(c, modes)| {
+                ["off", "on"]
+                    .iter()
+                    .zip(modes)
+                    .map(|(label, (t, b))| {
+                        serde_json::json!({
+                            "data_parallel": copies[c],
+                            "teacher_cache": label,
+                            "step": t,
+                            "batching": b,
+                            "samples_per_s": samples_per_s(t),
+                        })
+                    })
+                    .collect::<Vec<_>>()
+            })
+            .collect();
         let summary = serde_json::json!({
             "config": args.config,
             "batch_size": args.batch_size,
@@ -160,13 +226,15 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
             "device": format!("{device:?}"),
             "threads": args.threads,
             "cores": cores,
+            "data_parallel": copies[0],
             "cache_off": off,
             "cache_on": on,
             "batching_off": off_batch,
             "batching_on": on_batch,
-            "samples_per_s_off": samples_per_s(&off),
-            "samples_per_s_on": samples_per_s(&on),
-            "ratio_on_over_off": ratio,
+            "samples_per_s_off": samples_per_s(off),
+            "samples_per_s_on": samples_per_s(on),
+            "ratio_on_over_off": ratio(on, off),
+            "rows": rows,
             "cache_build_seconds": cache_build.as_ref().map(|c| c.seconds),
         });
         println!("{summary}");

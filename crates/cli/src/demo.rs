@@ -236,6 +236,10 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             format!("model.cot={name}"),
             format!("model.vlm={}", root.join("fixtures/qwen3vl_tiny").display()),
         ];
+        if args.jobs > 1 {
+            // each child process has one core's share: no replicas on threads of its own
+            o.push("optim.data_parallel=1".into());
+        }
         o.extend(args.overrides.iter().cloned());
         o
     };

@@ -80,6 +80,7 @@ fn main() {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
+    keep_freed_memory();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -90,6 +91,21 @@ fn main() {
     if let Err(e) = run(Cli::parse()) {
         eprintln!("error: {e:#}");
         std::process::exit(1);
+    }
+}
+
+/// libtorch frees and re-allocates the same activation buffers every step. By default glibc
+/// hands blocks over 128 KiB back to the kernel (and lowers the heap top), so each step pays
+/// for zeroed fresh pages again: a 2,200-step demo took 25 million page faults. Keeping freed
+/// memory for reuse cut the page faults of `bench train` (demo config) 4-5x and its system
+/// time 2-2.5x; its step time moved less than the machine's noise.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
     }
 }
 

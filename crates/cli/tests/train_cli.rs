@@ -2,7 +2,8 @@
 //! uninterrupted run after the last checkpoint, and leaves no corrupt checkpoint behind. The run
 //! keeps an EMA of its weights, so a resume that continued from the averaged weights
 //! (`policy.safetensors`) instead of the raw ones (`train_weights.safetensors`) would show, and
-//! draws frames by task repeats, so the resumed epochs are those of the weighted pool.
+//! draws frames by task repeats, so the resumed epochs are those of the weighted pool, and
+//! splits each batch over two data-parallel replicas.
 
 mod common;
 
@@ -38,6 +39,9 @@ fn train_cmd(dataset: &Path, out: &Path, resume: bool) -> Command {
         "output.log_every=1".into(),
         "output.keep=2".into(),
         "optim.ema_decay=0.9".into(),
+        // two copies of the policy on two threads: a resume re-makes them from the restored
+        // weights (the in-process resume test in crates/train covers one copy)
+        "optim.data_parallel=2".into(),
     ]
     .into_iter()
     .chain(LEFT_OUT.iter().map(|t| format!("data.task_repeats.{t}=0")))

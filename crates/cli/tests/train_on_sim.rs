@@ -22,7 +22,7 @@ use tch::{Device, Kind};
 use train::batch::{BatchBuilder, TeacherInput};
 use train::optim::{AdamW, AdamWConfig};
 use train::schedule::Schedule;
-use train::step::{policy_parameters, train_step, StepConfig};
+use train::step::{policy_parameters, train_step, StepConfig, StepModels};
 
 fn fixtures() -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../fixtures"))
@@ -125,16 +125,20 @@ fn trains_on_a_recorded_dataset_with_a_tiny_hf_checkpoint() {
         targets.cot_mask.sum(Kind::Int64).int64_value(&[]) > 0,
         "recorded CoT reaches the batch"
     );
+    let models = StepModels {
+        policy: &policy,
+        aux: Some(&aux),
+        replicas: None,
+    };
     let mut losses = Vec::new();
     for step in 0..100 {
         let r = train_step(
-            &policy,
+            &models,
             &mut opt,
             &schedule,
             &step_cfg,
             step,
             &[(&obs[..], &targets)],
-            Some(&aux),
         )
         .unwrap();
         assert!(!r.skipped);
@@ -169,13 +173,12 @@ fn trains_on_a_recorded_dataset_with_a_tiny_hf_checkpoint() {
             .build(&samples)
             .map_err(|e| data::DataError::input(e.to_string()))?;
         let r = train_step(
-            &policy,
+            &models,
             &mut opt,
             &schedule,
             &step_cfg,
             step,
             &[(&obs[..], &targets)],
-            Some(&aux),
         )
         .map_err(|e| data::DataError::input(e.to_string()))?;
         assert!(r.loss.is_finite());

@@ -7,6 +7,8 @@
 //! - Sampling: K Euler steps from `a_0`: `a ← a + v_θ(a, t_k)/K`, `t_k = k/K`.
 //!
 //! All randomness comes from libtorch's generator, so `tch::manual_seed` makes it reproducible.
+//! Training can draw it up front ([`FlowDraws`]) so that micro-batches computed on several
+//! threads at once still get the numbers a sequential run would have drawn.
 
 use crate::action_head::{ActionHead, DitContext};
 use crate::{PolicyError, Result};
@@ -32,8 +34,41 @@ pub fn sample_time(batch: i64, device: Device) -> Result<Tensor> {
         .f_clamp(0.0, 1.0)?)
 }
 
+/// The random numbers of one flow-matching loss: noise a_0 `[B·r, H, A]` and times t `[B·r]`
+/// for a batch of B chunks with r noise repeats.
+#[derive(Debug)]
+pub struct FlowDraws {
+    pub noise: Tensor,
+    pub t: Tensor,
+}
+
+impl FlowDraws {
+    /// Draws from libtorch's generator on `device`: the noise first, then the times, the order
+    /// [`flow_matching_loss`] has always drawn them in.
+    pub fn draw(
+        batch: i64,
+        horizon: i64,
+        action_dim: i64,
+        repeats: i64,
+        device: Device,
+    ) -> Result<Self> {
+        if repeats < 1 {
+            return Err(PolicyError::input(format!(
+                "noise repeats must be at least 1, got {repeats}"
+            )));
+        }
+        let noise = Tensor::f_randn(
+            [batch * repeats, horizon, action_dim],
+            (Kind::Float, device),
+        )?;
+        let t = sample_time(batch * repeats, device)?;
+        Ok(Self { noise, t })
+    }
+}
+
 /// Flow-matching loss (scalar, f32) of `head` on action chunks `actions: [B, H, A]` with
-/// `action_mask: [B, H]` (nonzero = real step, 0 = past the episode end).
+/// `action_mask: [B, H]` (nonzero = real step, 0 = past the episode end), drawing its noise and
+/// times here.
 ///
 /// `repeats = r ≥ 1` draws r independent (t, noise) pairs per sample, reusing the context tiled
 /// along the batch. Padded steps are zeroed before noising so their content cannot reach the real
@@ -46,25 +81,38 @@ pub fn flow_matching_loss(
     state: Option<&Tensor>,
     repeats: i64,
 ) -> Result<Tensor> {
-    if repeats < 1 {
-        return Err(PolicyError::input(format!(
-            "noise repeats must be at least 1, got {repeats}"
-        )));
-    }
+    check_inputs(head, ctx, actions, action_mask, repeats)?;
     let s = actions.size();
-    if s.len() != 3 || s[0] != ctx.batch() || s[2] != head.action_dim() {
+    let draws = FlowDraws::draw(s[0], s[1], s[2], repeats, head.device())?;
+    flow_matching_loss_drawn(head, ctx, actions, action_mask, state, &draws)
+}
+
+/// As [`flow_matching_loss`], with the noise and times given (their batch is B·r).
+pub fn flow_matching_loss_drawn(
+    head: &ActionHead,
+    ctx: &DitContext,
+    actions: &Tensor,
+    action_mask: &Tensor,
+    state: Option<&Tensor>,
+    draws: &FlowDraws,
+) -> Result<Tensor> {
+    let s = actions.size();
+    let drawn = draws.t.size().first().copied().unwrap_or(0);
+    let repeats = if s.first().is_some_and(|&b| b > 0 && drawn % b == 0) {
+        drawn / s[0]
+    } else {
+        0
+    };
+    check_inputs(head, ctx, actions, action_mask, repeats)?;
+    if draws.noise.size() != [drawn, s[1], s[2]] || draws.t.size() != [drawn] {
         return Err(PolicyError::input(format!(
-            "actions have shape {s:?}, expected [{}, horizon, {}] (batch, action_dim)",
-            ctx.batch(),
-            head.action_dim()
-        )));
-    }
-    if action_mask.size() != [s[0], s[1]] {
-        return Err(PolicyError::input(format!(
-            "action mask has shape {:?}, expected [{}, {}]",
-            action_mask.size(),
+            "flow-matching draws have noise {:?} and times {:?}; chunks {s:?} need noise [r·{}, {}, {}] and times [r·{}]",
+            draws.noise.size(),
+            draws.t.size(),
             s[0],
-            s[1]
+            s[1],
+            s[2],
+            s[0]
         )));
     }
     let device = head.device();
@@ -94,8 +142,8 @@ pub fn flow_matching_loss(
     let ctx = ctx_r.as_ref().unwrap_or(ctx);
     let batch = ctx.batch();
 
-    let noise = Tensor::f_randn(actions.size(), (Kind::Float, device))?;
-    let t = sample_time(batch, device)?;
+    let noise = draws.noise.f_to_device(device)?;
+    let t = draws.t.f_to_device(device)?;
     let tb = t.f_view([batch, 1, 1])?;
     let noisy = tb
         .f_mul(&actions)?
@@ -116,6 +164,38 @@ pub fn flow_matching_loss(
         .f_mul_scalar(head.action_dim() as f64)?
         .f_clamp_min(1.0)?;
     Ok(err.f_div(&count)?)
+}
+
+/// The shapes [`flow_matching_loss`] takes, and at least one noise repeat.
+fn check_inputs(
+    head: &ActionHead,
+    ctx: &DitContext,
+    actions: &Tensor,
+    action_mask: &Tensor,
+    repeats: i64,
+) -> Result<()> {
+    if repeats < 1 {
+        return Err(PolicyError::input(format!(
+            "noise repeats must be at least 1, got {repeats}"
+        )));
+    }
+    let s = actions.size();
+    if s.len() != 3 || s[0] != ctx.batch() || s[2] != head.action_dim() {
+        return Err(PolicyError::input(format!(
+            "actions have shape {s:?}, expected [{}, horizon, {}] (batch, action_dim)",
+            ctx.batch(),
+            head.action_dim()
+        )));
+    }
+    if action_mask.size() != [s[0], s[1]] {
+        return Err(PolicyError::input(format!(
+            "action mask has shape {:?}, expected [{}, {}]",
+            action_mask.size(),
+            s[0],
+            s[1]
+        )));
+    }
+    Ok(())
 }
 
 /// Generic Euler integrator: `steps` updates `a ← a + v(a, t_k)/K`, `t_k = k/K`, from `a0`.

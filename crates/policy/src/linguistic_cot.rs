@@ -30,6 +30,20 @@ impl AuxDecoder {
         Self { vs, lm }
     }
 
+    /// The same frozen LM in a VarStore of its own (same device, kind and weights): what a
+    /// training replica on another thread uses, since a tensor may move between threads but
+    /// not be shared by them.
+    pub fn replica(&self) -> Result<Self> {
+        let mut vs = VarStore::new(self.vs.device());
+        vs.set_kind(self.vs.kind());
+        let lm = {
+            let _zeros = models::nn::skip_init();
+            Qwen3Lm::new(vs.root(), self.lm.config())?
+        };
+        vs.copy(&self.vs)?;
+        Ok(Self::frozen(vs, lm))
+    }
+
     pub fn width(&self) -> i64 {
         self.lm.config().hidden_size
     }

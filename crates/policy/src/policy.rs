@@ -9,7 +9,7 @@
 
 use crate::action_head::{ActionHead, DitContext};
 use crate::config::PolicyConfig;
-use crate::flow_matching::{flow_matching_loss, sample_actions};
+use crate::flow_matching::{flow_matching_loss_drawn, sample_actions, FlowDraws};
 use crate::linguistic_cot::{AuxDecoder, LinguisticCotHead};
 use crate::sequence::{collate, gather_rows, layout, PromptTokens, SampleLayout, SequenceBatch};
 use crate::visual_cot::VisualCotHead;
@@ -161,6 +161,24 @@ impl DualCotPolicy {
         Ok(policy)
     }
 
+    /// The same policy (configuration, weights, frozen parts) in a VarStore of its own on the
+    /// same device and in the same kind: a data-parallel training replica for another thread,
+    /// since a tensor may move between threads but not be shared by them.
+    pub fn replica(&self, vlm_config: &Qwen3VlConfig) -> Result<Self> {
+        let mut copy = {
+            let _zeros = models::nn::skip_init();
+            Self::new(
+                vlm_config,
+                self.tokens.clone(),
+                self.config.clone(),
+                self.device,
+            )?
+        };
+        copy.vs.set_kind(self.vs.kind());
+        copy.vs.copy(&self.vs)?;
+        Ok(copy)
+    }
+
     /// Copies a Hugging Face Qwen3-VL checkpoint into the VLM part.
     pub fn load_vlm(&self, dir: &Path) -> Result<()> {
         Qwen3Vl::load_weights(&self.vs, "vlm.", dir)?;
@@ -300,16 +318,47 @@ impl DualCotPolicy {
         targets: &Targets,
         aux: Option<&AuxDecoder>,
     ) -> Result<Losses> {
+        let draws = self.flow_draws(targets)?;
+        self.loss_drawn(obs, targets, aux, &draws)
+    }
+
+    /// The flow-matching noise and times of a batch's loss (all of the loss's randomness),
+    /// drawn from libtorch's generator.
+    pub fn flow_draws(&self, targets: &Targets) -> Result<FlowDraws> {
+        let s = targets.actions.size();
+        if s.len() != 3 {
+            return Err(PolicyError::input(format!(
+                "target actions have shape {s:?}, expected [batch, horizon, action_dim]"
+            )));
+        }
+        FlowDraws::draw(
+            s[0],
+            s[1],
+            s[2],
+            self.config.repeated_diffusion_steps,
+            self.device,
+        )
+    }
+
+    /// As [`Self::loss`], with the randomness drawn beforehand ([`Self::flow_draws`]): what lets
+    /// replicas on other threads compute micro-batches with the numbers a sequential run draws.
+    pub fn loss_drawn(
+        &self,
+        obs: &[Observation],
+        targets: &Targets,
+        aux: Option<&AuxDecoder>,
+        draws: &FlowDraws,
+    ) -> Result<Losses> {
         let enc = self.encode(obs)?;
         let state = self.states(obs)?;
         let ctx = self.head.context(&enc.h_vlm, Some(&enc.mask))?;
-        let l_act = flow_matching_loss(
+        let l_act = flow_matching_loss_drawn(
             &self.head,
             &ctx,
             &targets.actions.f_to_device(self.device)?,
             &targets.action_mask.f_to_device(self.device)?,
             state.as_ref(),
-            self.config.repeated_diffusion_steps,
+            draws,
         )?;
         let mut total = l_act.f_mul_scalar(self.config.lambda_act)?;
         let mut visual = None;

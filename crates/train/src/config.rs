@@ -181,6 +181,13 @@ pub struct OptimSection {
     pub batch_size: usize,
     #[serde(default = "one_usize")]
     pub grad_accumulation: usize,
+    /// CPU data parallelism: each batch is split into this many equal micro-batches, computed
+    /// at once by as many copies of the policy on as many threads (one libtorch thread each)
+    /// and their gradients added, i.e. gradient accumulation run concurrently
+    /// (`crates/train/src/replicas.rs`). Set it to the number of cores; it must divide
+    /// `batch_size`. 1 (the default) trains one copy with libtorch's own threads.
+    #[serde(default = "one_usize")]
+    pub data_parallel: usize,
     #[serde(default)]
     pub max_grad_norm: Option<f64>,
     #[serde(default)]
@@ -291,6 +298,12 @@ impl TrainConfig {
                 "optim.steps, optim.batch_size and optim.grad_accumulation must be positive".into(),
             );
         }
+        if o.data_parallel == 0 || !o.batch_size.is_multiple_of(o.data_parallel) {
+            return Err(format!(
+                "optim.data_parallel must be positive and divide optim.batch_size ({}), got {}",
+                o.batch_size, o.data_parallel
+            ));
+        }
         if let Some(d) = o.ema_decay.filter(|d| !(*d > 0.0 && *d < 1.0)) {
             return Err(format!("optim.ema_decay must be in (0, 1), got {d}"));
         }
@@ -379,6 +392,20 @@ mod tests {
         assert!(err.contains("model.lambda_vis"), "{err}");
         let err = with(&["model.lambda_foo=1"]).unwrap_err();
         assert!(err.contains("lambda_foo"), "{err}");
+    }
+
+    #[test]
+    fn data_parallel_must_divide_the_batch() {
+        assert_eq!(with(&[]).unwrap().optim.data_parallel, 1, "off by default");
+        let ok = with(&["optim.batch_size=16", "optim.data_parallel=4"]).unwrap();
+        assert_eq!(ok.optim.data_parallel, 4);
+        for bad in ["optim.data_parallel=3", "optim.data_parallel=0"] {
+            let err = with(&["optim.batch_size=16", bad]).unwrap_err();
+            assert!(
+                err.contains("optim.data_parallel") && err.contains("optim.batch_size (16)"),
+                "{err}"
+            );
+        }
     }
 
     #[test]

@@ -2,9 +2,10 @@
 //! warmup + cosine schedule ([`schedule`]), an EMA of the weights ([`ema`]), atomic checkpoints
 //! with exact resume ([`checkpoint`]), dataset samples to policy inputs ([`batch`]), random
 //! checkpoints for tests and serving ([`init`]), JSONL metrics ([`metrics`]) and
-//! their PNG plots ([`plots`]), the teacher-feature cache ([`teacher_cache`]) and the step itself
-//! ([`step`]). Inspection: the depth probe on H_vis ([`probe`]), decoded-CoT scoring
-//! ([`cot_match`]), checkpoint frames ([`frames`]), [`explain`] and its PNG panels ([`panel`]).
+//! their PNG plots ([`plots`]), the teacher-feature cache ([`teacher_cache`]), the step itself
+//! ([`step`]) and its data-parallel replicas on CPU threads ([`replicas`]). Inspection: the
+//! depth probe on H_vis ([`probe`]), decoded-CoT scoring ([`cot_match`]), checkpoint frames
+//! ([`frames`]), [`explain`] and its PNG panels ([`panel`]).
 
 pub mod aux_pretrain;
 pub mod batch;
@@ -23,6 +24,7 @@ pub mod optim;
 pub mod panel;
 pub mod plots;
 pub mod probe;
+pub mod replicas;
 pub mod run;
 pub mod schedule;
 pub mod step;

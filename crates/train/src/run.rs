@@ -10,8 +10,9 @@ use crate::config::{TeacherSection, TrainConfig};
 use crate::ema::Ema;
 use crate::metrics::MetricsLog;
 use crate::optim::{AdamW, AdamWConfig, GroupConfig};
+use crate::replicas::Replicas;
 use crate::schedule::Schedule;
-use crate::step::{policy_parameters, train_step, StepConfig};
+use crate::step::{policy_parameters, train_step, StepConfig, StepModels};
 use crate::teacher_cache::{attach, CacheSpec, CacheStatus};
 use crate::{Result, TrainError};
 use data::cot::{CotReader, CotSource};
@@ -348,6 +349,17 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
             println!("resumed from {} at step {step}", dir.display());
         }
     }
+    // copies of the policy for the other cores, made after a resume so they start from its weights
+    let replicas = match o.data_parallel {
+        0 | 1 => None,
+        _ if device != Device::Cpu => {
+            return Err(input(format!(
+                "optim.data_parallel = {} splits batches over CPU threads; on {device:?} use 1",
+                o.data_parallel
+            )))
+        }
+        n => Some(Replicas::spawn(n - 1, &policy, &vlm_cfg, aux.as_ref())?),
+    };
     let config_json = serde_json::json!({"train": cfg, "policy": policy.config});
     std::fs::write(
         out.join(RUN_CONFIG_FILE),
@@ -400,7 +412,9 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     });
     let mut last_loss = f64::NAN;
     let mut last_ckpt = checkpointer.latest()?.unwrap_or_default();
+    // the micro-batches of the step being gathered: `data_parallel` per loader batch
     let mut pending: Vec<(Vec<policy::Observation>, policy::Targets)> = Vec::new();
+    let mut pending_batches = 0usize;
     let save = |policy: &DualCotPolicy,
                 opt: &AdamW,
                 ema: Option<&Ema>,
@@ -424,36 +438,36 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     // main-thread time turning samples into tensors (images, tokens, teacher features)
     let mut batch_seconds = 0.0;
     while step < o.steps && error.is_none() {
-        let micro = step * o.grad_accumulation as u64 + pending.len() as u64;
+        let micro = step * o.grad_accumulation as u64 + pending_batches as u64;
         let (epoch, first) = (
             micro / per_epoch as u64,
             (micro % per_epoch as u64) as usize,
         );
         run_epoch(&reader, &loader, epoch, first, |_, samples| {
             let built = Instant::now();
-            let batch = builder.build(&samples);
-            batch_seconds += built.elapsed().as_secs_f64();
-            match batch {
-                Ok(b) => pending.push(b),
-                Err(e) => {
-                    error = Some(e);
-                    return Ok(Flow::Stop);
+            let shard = samples.len().div_ceil(o.data_parallel.max(1)).max(1);
+            for part in samples.chunks(shard) {
+                match builder.build(part) {
+                    Ok(b) => pending.push(b),
+                    Err(e) => {
+                        error = Some(e);
+                        return Ok(Flow::Stop);
+                    }
                 }
             }
-            if pending.len() < o.grad_accumulation {
+            batch_seconds += built.elapsed().as_secs_f64();
+            pending_batches += 1;
+            if pending_batches < o.grad_accumulation {
                 return Ok(Flow::Continue);
             }
             let micro: Vec<(&[policy::Observation], &policy::Targets)> =
                 pending.iter().map(|(ob, t)| (&ob[..], t)).collect();
-            let report = match train_step(
-                &policy,
-                &mut opt,
-                &schedule,
-                &step_cfg,
-                step,
-                &micro,
-                aux.as_ref(),
-            ) {
+            let models = StepModels {
+                policy: &policy,
+                aux: aux.as_ref(),
+                replicas: replicas.as_ref(),
+            };
+            let report = match train_step(&models, &mut opt, &schedule, &step_cfg, step, &micro) {
                 Ok(r) => r,
                 Err(e) => {
                     error = Some(e);
@@ -461,6 +475,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                 }
             };
             pending.clear();
+            pending_batches = 0;
             step += 1;
             if report.skipped {
                 nan_steps += 1;

@@ -4,8 +4,10 @@
 //! run was interrupted before it — which is what makes a resumed run equal an uninterrupted one.
 
 use crate::optim::AdamW;
+use crate::replicas::Replicas;
 use crate::schedule::Schedule;
-use crate::Result;
+use crate::{Result, TrainError};
+use policy::flow_matching::FlowDraws;
 use policy::linguistic_cot::AuxDecoder;
 use policy::{DualCotPolicy, Observation, Targets};
 
@@ -30,36 +32,61 @@ pub struct StepReport {
     pub skipped: bool,
 }
 
-/// Runs step `step` over `micro_batches` (their gradients are averaged).
+/// What computes a step: the policy being trained, the frozen aux LM (when the linguistic
+/// stream is on) and the policy's data-parallel replicas on other threads, if any.
+#[derive(Clone, Copy)]
+pub struct StepModels<'a> {
+    pub policy: &'a DualCotPolicy,
+    pub aux: Option<&'a AuxDecoder>,
+    pub replicas: Option<&'a Replicas>,
+}
+
+/// Runs step `step` over `micro_batches` (their gradients are averaged). Without replicas they
+/// run here one after another; with R replicas they go out in rounds of 1 + R computed at once,
+/// the first of a round on this thread, the others on replicas 1..R. Either way the step's
+/// randomness is drawn first, in micro-batch order, so both give the same numbers.
 pub fn train_step(
-    policy: &DualCotPolicy,
+    models: &StepModels,
     opt: &mut AdamW,
     schedule: &Schedule,
     cfg: &StepConfig,
     step: u64,
     micro_batches: &[(&[Observation], &Targets)],
-    aux: Option<&AuxDecoder>,
 ) -> Result<StepReport> {
+    let replicas = models.replicas;
     tch::manual_seed((cfg.seed.wrapping_mul(1_000_003).wrapping_add(step)) as i64 & i64::MAX);
     opt.zero_grad();
     let n = micro_batches.len().max(1) as f64;
-    let (mut loss, mut action, mut visual, mut linguistic) = (0.0, 0.0, None::<f64>, None::<f64>);
-    let mut finite = true;
-    for (obs, targets) in micro_batches {
-        let l = policy.loss(obs, targets, aux)?;
-        let value = l.total.double_value(&[]);
-        if !value.is_finite() {
-            finite = false;
+    let mut draws = Vec::with_capacity(micro_batches.len());
+    for (_, targets) in micro_batches {
+        draws.push(models.policy.flow_draws(targets)?);
+    }
+    let per_round = 1 + replicas.map_or(0, Replicas::len);
+    let mut results: Vec<MicroBatchLosses> = Vec::with_capacity(micro_batches.len());
+    let mut draws = draws.into_iter();
+    for round in micro_batches.chunks(per_round) {
+        let round_draws: Vec<FlowDraws> = draws.by_ref().take(round.len()).collect();
+        results.extend(run_round(models, round, round_draws, n)?);
+        if results.iter().any(|r| !r.total.is_finite()) {
             break;
         }
-        l.total.f_div_scalar(n)?.backward();
-        loss += value / n;
-        action += l.action / n;
-        if let Some(v) = l.visual {
+    }
+    let finite =
+        results.len() == micro_batches.len() && results.iter().all(|r| r.total.is_finite());
+    let (mut loss, mut action, mut visual, mut linguistic) = (0.0, 0.0, None::<f64>, None::<f64>);
+    for r in results.iter().filter(|r| r.total.is_finite()) {
+        loss += r.total / n;
+        action += r.action / n;
+        if let Some(v) = r.visual {
             *visual.get_or_insert(0.0) += v / n;
         }
-        if let Some(v) = l.linguistic {
+        if let Some(v) = r.linguistic {
             *linguistic.get_or_insert(0.0) += v / n;
+        }
+    }
+    if finite {
+        if let Some(r) = replicas {
+            r.add_gradients_to_main()?;
         }
     }
     let grad_norm = if finite {
@@ -74,6 +101,9 @@ pub fn train_step(
     } else {
         opt.step(lr_factor)?;
     }
+    if let Some(r) = replicas {
+        r.sync()?;
+    }
     Ok(StepReport {
         step,
         loss: if finite { loss } else { f64::NAN },
@@ -83,6 +113,79 @@ pub fn train_step(
         grad_norm,
         lr_factor,
         skipped,
+    })
+}
+
+/// One round: `round[0]` on this thread while replica k computes `round[k + 1]`.
+fn run_round(
+    models: &StepModels,
+    round: &[(&[Observation], &Targets)],
+    draws: Vec<FlowDraws>,
+    divisor: f64,
+) -> Result<Vec<MicroBatchLosses>> {
+    let mut draws = draws.into_iter();
+    let here = draws
+        .next()
+        .ok_or_else(|| TrainError::Input("a round without micro-batches".into()))?;
+    let mut started = 0;
+    let mut failed_start = None;
+    if let Some(r) = models.replicas {
+        for ((obs, targets), d) in round[1..].iter().zip(draws) {
+            if let Err(e) = r.start(started, obs, targets, d, divisor) {
+                failed_start = Some(e);
+                break;
+            }
+            started += 1;
+        }
+    }
+    let (obs, targets) = round[0];
+    let mine = match failed_start {
+        None => micro_batch_backward(models.policy, obs, targets, models.aux, &here, divisor),
+        Some(e) => Err(e),
+    };
+    // every started replica is waited for before an error returns: none may still be writing
+    // its gradients when the caller goes on
+    let theirs: Vec<Result<MicroBatchLosses>> = match models.replicas {
+        Some(r) => (0..started).map(|k| r.finish(k)).collect(),
+        None => Vec::new(),
+    };
+    let mut out = vec![mine?];
+    for t in theirs {
+        out.push(t?);
+    }
+    Ok(out)
+}
+
+/// The loss values of one micro-batch whose backward pass has run (it is skipped when the
+/// total is NaN/Inf: that step will not be applied).
+#[derive(Debug, Clone, Copy)]
+pub struct MicroBatchLosses {
+    pub total: f64,
+    pub action: f64,
+    pub visual: Option<f64>,
+    pub linguistic: Option<f64>,
+}
+
+/// Forward and backward of one micro-batch, its loss divided by `divisor` (the number of
+/// micro-batches of the step) so that the accumulated gradients are their mean.
+pub fn micro_batch_backward(
+    policy: &DualCotPolicy,
+    obs: &[Observation],
+    targets: &Targets,
+    aux: Option<&AuxDecoder>,
+    draws: &FlowDraws,
+    divisor: f64,
+) -> Result<MicroBatchLosses> {
+    let l = policy.loss_drawn(obs, targets, aux, draws)?;
+    let total = l.total.double_value(&[]);
+    if total.is_finite() {
+        l.total.f_div_scalar(divisor)?.backward();
+    }
+    Ok(MicroBatchLosses {
+        total,
+        action: l.action,
+        visual: l.visual,
+        linguistic: l.linguistic,
     })
 }
 

@@ -15,8 +15,9 @@ use tch::{Device, Kind, Tensor};
 use train::checkpoint::{restore, Checkpointer, TrainerState, POLICY_WEIGHTS, TRAIN_WEIGHTS};
 use train::ema::Ema;
 use train::optim::{AdamW, AdamWConfig, GroupConfig};
+use train::replicas::Replicas;
 use train::schedule::Schedule;
-use train::step::{policy_parameters, train_step, StepConfig};
+use train::step::{policy_parameters, train_step, StepConfig, StepModels};
 
 static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
@@ -204,6 +205,15 @@ fn setup(seed: i64) -> Setup {
     }
 }
 
+/// The setup's policy and aux LM, without replicas.
+fn alone(s: &Setup) -> StepModels<'_> {
+    StepModels {
+        policy: &s.policy,
+        aux: Some(&s.aux),
+        replicas: None,
+    }
+}
+
 fn optimizer(policy: &DualCotPolicy) -> AdamW {
     AdamW::new(policy_parameters(policy), AdamWConfig::uniform(1e-3, 3)).unwrap()
 }
@@ -222,19 +232,83 @@ fn run(s: &Setup, opt: &mut AdamW, steps: std::ops::Range<u64>) -> Vec<f64> {
     steps
         .map(|k| {
             let r = train_step(
-                &s.policy,
+                &alone(s),
                 opt,
                 &SCHEDULE,
                 &STEP,
                 k,
                 &[(&s.obs[..], &s.targets)],
-                Some(&s.aux),
             )
             .unwrap();
             assert!(!r.skipped);
             r.loss
         })
         .collect()
+}
+
+/// Row `i` of every target tensor: one sample's micro-batch.
+fn target_row(t: &Targets, i: i64) -> Targets {
+    Targets {
+        actions: t.actions.narrow(0, i, 1),
+        action_mask: t.action_mask.narrow(0, i, 1),
+        cot_ids: t.cot_ids.narrow(0, i, 1),
+        cot_mask: t.cot_mask.narrow(0, i, 1),
+        teacher_features: t.teacher_features.as_ref().map(|f| f.narrow(0, i, 1)),
+    }
+}
+
+#[test]
+fn data_parallel_replicas_take_the_step_sequential_micro_batches_take() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let vlm_cfg = Qwen3VlConfig::from_file(&fixtures().join("qwen3vl_tiny/config.json")).unwrap();
+    let (seq, par, init) = (setup(5), setup(5), setup(5));
+    // one sample per micro-batch, so the two threads of the parallel run each take one
+    let rows = [target_row(&seq.targets, 0), target_row(&seq.targets, 1)];
+    let micro = [(&seq.obs[0..1], &rows[0]), (&seq.obs[1..2], &rows[1])];
+    let (mut opt_seq, mut opt_par) = (optimizer(&seq.policy), optimizer(&par.policy));
+    let threads = tch::get_num_threads();
+    let replicas = Replicas::spawn(1, &par.policy, &vlm_cfg, Some(&par.aux)).unwrap();
+    assert_eq!(tch::get_num_threads(), 1, "one libtorch thread per replica");
+    for k in 0..3 {
+        let a = train_step(&alone(&seq), &mut opt_seq, &SCHEDULE, &STEP, k, &micro).unwrap();
+        let b = train_step(
+            &StepModels {
+                policy: &par.policy,
+                aux: Some(&par.aux),
+                replicas: Some(&replicas),
+            },
+            &mut opt_par,
+            &SCHEDULE,
+            &STEP,
+            k,
+            &micro,
+        )
+        .unwrap();
+        println!(
+            "step {k}: loss {} / {}, grad norm {} / {}",
+            a.loss, b.loss, a.grad_norm, b.grad_norm
+        );
+        assert!(!a.skipped && !b.skipped);
+        assert!((a.loss - b.loss).abs() <= 1e-5 * a.loss.abs(), "step {k}");
+        assert!(
+            (a.grad_norm - b.grad_norm).abs() <= 1e-4 * a.grad_norm,
+            "step {k}: the replica's gradient was added"
+        );
+        assert!((a.action - b.action).abs() <= 1e-5 * a.action.abs());
+    }
+    drop(replicas);
+    assert_eq!(tch::get_num_threads(), threads, "thread count put back");
+    let params = |s: &Setup| policy_parameters(&s.policy).into_iter();
+    let (mut diff, mut moved) = (0f64, 0f64);
+    for (((name, a, _), (_, b, _)), (_, c, _)) in params(&seq).zip(params(&par)).zip(params(&init))
+    {
+        diff = diff.max((&a - &b).abs().max().double_value(&[]));
+        moved = moved.max((&a - &c).abs().max().double_value(&[]));
+        assert_eq!(a.size(), b.size(), "{name}");
+    }
+    println!("after 3 steps: max |sequential − parallel| {diff:e}, max |Δ from init| {moved:e}");
+    assert!(diff < 1e-5, "max |Δ| {diff}");
+    assert!(moved > 1e-3, "training moved the weights ({moved})");
 }
 
 #[test]
@@ -446,13 +520,12 @@ fn nan_loss_skips_the_step_and_keeps_the_weights() {
         .map(|(_, t, _)| t.copy())
         .collect();
     let r = train_step(
-        &s.policy,
+        &alone(&s),
         &mut opt,
         &SCHEDULE,
         &STEP,
         0,
         &[(&s.obs[..], &s.targets)],
-        Some(&s.aux),
     )
     .unwrap();
     assert!(r.skipped && r.loss.is_nan());
