@@ -84,35 +84,30 @@ pub fn flow_matching_loss(
     check_inputs(head, ctx, actions, action_mask, repeats)?;
     let s = actions.size();
     let draws = FlowDraws::draw(s[0], s[1], s[2], repeats, head.device())?;
-    flow_matching_loss_drawn(head, ctx, actions, action_mask, state, &draws)
+    flow_matching_loss_drawn(head, ctx, actions, action_mask, state, repeats, &draws)
 }
 
-/// As [`flow_matching_loss`], with the noise and times given (their batch is B·r).
+/// As [`flow_matching_loss`], with the noise and times given (drawn for `repeats`, so their
+/// batch is B·r).
 pub fn flow_matching_loss_drawn(
     head: &ActionHead,
     ctx: &DitContext,
     actions: &Tensor,
     action_mask: &Tensor,
     state: Option<&Tensor>,
+    repeats: i64,
     draws: &FlowDraws,
 ) -> Result<Tensor> {
-    let s = actions.size();
-    let drawn = draws.t.size().first().copied().unwrap_or(0);
-    let repeats = if s.first().is_some_and(|&b| b > 0 && drawn % b == 0) {
-        drawn / s[0]
-    } else {
-        0
-    };
     check_inputs(head, ctx, actions, action_mask, repeats)?;
+    let s = actions.size();
+    let drawn = s[0] * repeats;
     if draws.noise.size() != [drawn, s[1], s[2]] || draws.t.size() != [drawn] {
         return Err(PolicyError::input(format!(
-            "flow-matching draws have noise {:?} and times {:?}; chunks {s:?} need noise [r·{}, {}, {}] and times [r·{}]",
+            "flow-matching draws have noise {:?} and times {:?}; {repeats} repeats of chunks {s:?} need noise [{drawn}, {}, {}] and times [{drawn}]",
             draws.noise.size(),
             draws.t.size(),
-            s[0],
             s[1],
-            s[2],
-            s[0]
+            s[2]
         )));
     }
     let device = head.device();

@@ -358,6 +358,7 @@ impl DualCotPolicy {
             &targets.actions.f_to_device(self.device)?,
             &targets.action_mask.f_to_device(self.device)?,
             state.as_ref(),
+            self.config.repeated_diffusion_steps,
             draws,
         )?;
         let mut total = l_act.f_mul_scalar(self.config.lambda_act)?;
