@@ -58,6 +58,10 @@ pub struct RecordArgs {
     /// Store RGB cameras as AV1 video instead of PNG.
     #[arg(long)]
     pub video: bool,
+    /// Threads that simulate and render episodes (default: one per core); the dataset is the
+    /// same bytes for any number.
+    #[arg(long)]
+    pub threads: Option<usize>,
 }
 
 impl RecordArgs {
@@ -80,6 +84,7 @@ impl RecordArgs {
             seed: 0,
             first_init: 0,
             video: false,
+            threads: None,
         }
     }
 }
@@ -190,23 +195,74 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
     let (mut frames_total, mut failed) = (0, 0);
-    for suite in &suites {
-        bar.set_message(suite.name());
-        for task in 0..suite.tasks().len() {
-            for init in args.first_init..args.first_init + args.episodes_per_task {
-                let ep = record_episode(*suite, task, init, &record).with_context(|| {
-                    format!("recording {} task {task} init {init}", suite.name())
-                })?;
+    let episodes: Vec<(Suite, usize, usize)> = suites
+        .iter()
+        .flat_map(|&suite| {
+            (0..suite.tasks().len()).flat_map(move |task| {
+                (args.first_init..args.first_init + args.episodes_per_task)
+                    .map(move |init| (suite, task, init))
+            })
+        })
+        .collect();
+    // Rendering takes most of the time: the episodes are simulated and rendered on every core
+    // (thread k takes episodes k, k + n, ...) while this thread encodes and writes them in
+    // order, so the dataset is the same bytes as a one-thread recording.
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        .max(1);
+    std::thread::scope(|scope| -> Result<()> {
+        let (tx, rx) = std::sync::mpsc::sync_channel(2 * threads);
+        for k in 0..threads {
+            let (tx, record, episodes) = (tx.clone(), &record, &episodes);
+            scope.spawn(move || {
+                for (i, &(suite, task, init)) in
+                    episodes.iter().enumerate().skip(k).step_by(threads)
+                {
+                    let ep = record_episode(suite, task, init, record)
+                        .with_context(|| {
+                            format!("recording {} task {task} init {init}", suite.name())
+                        })
+                        .and_then(|ep| {
+                            let frames =
+                                ep.frames.iter().map(to_frame).collect::<Result<Vec<_>>>()?;
+                            Ok((ep, frames))
+                        });
+                    let stop = ep.is_err();
+                    // a closed channel means the writer stopped on an error
+                    if tx.send((i, suite, ep)).is_err() || stop {
+                        return;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        let mut early = BTreeMap::new();
+        let mut next = 0;
+        for (i, suite, ep) in rx {
+            early.insert(i, (suite, ep));
+            while let Some((suite, ep)) = early.remove(&next) {
+                let (ep, frames) = ep?;
+                bar.set_message(suite.name());
                 if !ep.success {
                     failed += 1;
                 }
                 frames_total += ep.frames.len();
-                let frames = ep.frames.iter().map(to_frame).collect::<Result<Vec<_>>>()?;
                 writer.add_episode(&ep.instruction, frames)?;
                 bar.inc(1);
+                next += 1;
             }
         }
-    }
+        // a recording thread that stopped early sent the error that stopped it
+        match early.into_values().next() {
+            Some((_, Err(e))) => Err(e),
+            _ if next < episodes.len() => Err(anyhow::anyhow!(
+                "recording stopped after {next} of {} episodes",
+                episodes.len()
+            )),
+            _ => Ok(()),
+        }
+    })?;
     bar.finish_and_clear();
     let info = writer.finish()?;
     let info_path = args.out.join(RECORDING_INFO);

@@ -112,6 +112,51 @@ fn recorded_demonstrations_read_back_as_a_lerobot_dataset() {
     assert!(!info["frame"]["task"].as_str().unwrap().is_empty());
 }
 
+/// Every file of the dataset under `dir`, by path relative to it, with its bytes.
+fn files_of(dir: &std::path::Path) -> std::collections::BTreeMap<PathBuf, Vec<u8>> {
+    let mut out = std::collections::BTreeMap::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for entry in std::fs::read_dir(&d).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+            } else {
+                let rel = path.strip_prefix(dir).unwrap().to_path_buf();
+                out.insert(rel, std::fs::read(&path).unwrap());
+            }
+        }
+    }
+    out
+}
+
+/// Episodes are rendered on several threads and written in order: any thread count gives the
+/// same files, byte for byte.
+#[test]
+fn recording_threads_do_not_change_a_byte() {
+    let base = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sim-record-threads");
+    let _ = std::fs::remove_dir_all(&base);
+    let mut datasets = Vec::new();
+    for threads in ["1", "3"] {
+        let dir = base.join(threads);
+        let args = ["--episodes-per-task", "2", "--threads", threads];
+        let mut all = vec!["sim", "record", "--suite", "goal"];
+        all.extend_from_slice(&args);
+        all.extend_from_slice(&["--out", dir.to_str().unwrap()]);
+        dualcot(&all);
+        datasets.push(files_of(&dir));
+    }
+    assert!(datasets[0].len() >= 4, "{:?}", datasets[0].keys());
+    assert_eq!(
+        datasets[0].keys().collect::<Vec<_>>(),
+        datasets[1].keys().collect::<Vec<_>>()
+    );
+    for (path, bytes) in &datasets[0] {
+        assert!(bytes == &datasets[1][path], "{} differs", path.display());
+    }
+    let _ = std::fs::remove_dir_all(&base);
+}
+
 #[test]
 fn first_init_records_from_later_initial_states_and_names_one_out_of_range() {
     let base = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sim-record-first-init");

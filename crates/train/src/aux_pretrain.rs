@@ -49,17 +49,37 @@ pub fn pretrain_aux_lm(
     let starts = pc.prefix_len.max(1);
     let vs = VarStore::new(device);
     let lm = Qwen3Lm::new(vs.root(), cfg)?;
-    let corpus: Vec<Vec<i64>> = texts
-        .iter()
-        .map(|t| {
-            // the policy's targets: at most `max_tokens − 1` CoT tokens, then `end`
-            let mut ids = vec![start; starts];
-            ids.extend(tokenizer.encode(t)?);
-            ids.truncate(starts + pc.max_tokens.saturating_sub(1));
-            ids.push(end);
-            Ok(ids)
-        })
-        .collect::<std::result::Result<_, models::ModelError>>()?;
+    let encode = |t: &String| {
+        // the policy's targets: at most `max_tokens − 1` CoT tokens, then `end`
+        let mut ids = vec![start; starts];
+        ids.extend(tokenizer.encode(t)?);
+        ids.truncate(starts + pc.max_tokens.saturating_sub(1));
+        ids.push(end);
+        Ok(ids)
+    };
+    // tens of thousands of texts: tokenised on every core, in order
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let per_thread = texts.len().div_ceil(cores.max(1)).max(1);
+    let corpus: Vec<Vec<i64>> = std::thread::scope(|scope| {
+        let parts: Vec<_> = texts
+            .chunks(per_thread)
+            .map(|part| {
+                scope.spawn(move || {
+                    part.iter()
+                        .map(encode)
+                        .collect::<std::result::Result<Vec<_>, models::ModelError>>()
+                })
+            })
+            .collect();
+        let mut corpus = Vec::with_capacity(texts.len());
+        for part in parts {
+            let part = part
+                .join()
+                .map_err(|_| TrainError::Input("a tokenizer thread panicked".into()))??;
+            corpus.extend(part);
+        }
+        Ok::<_, TrainError>(corpus)
+    })?;
     let params: Vec<(String, Tensor, usize)> =
         vs.variables().into_iter().map(|(n, t)| (n, t, 0)).collect();
     let mut opt = AdamW::new(params, AdamWConfig::uniform(pc.lr, 1))?;

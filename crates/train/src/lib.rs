@@ -1,4 +1,5 @@
-//! Training DualCoT-VLA: AdamW with parameter groups and checkpointable state ([`optim`]),
+//! Training DualCoT-VLA: AdamW with parameter groups and checkpointable state ([`optim`]; on
+//! CPU its elementwise work runs as fused loops over the raw f32 values, [`fused_cpu`]),
 //! warmup + cosine schedule ([`schedule`]), an EMA of the weights ([`ema`]), atomic checkpoints
 //! with exact resume ([`checkpoint`]), dataset samples to policy inputs ([`batch`]), random
 //! checkpoints for tests and serving ([`init`]), JSONL metrics ([`metrics`]) and
@@ -17,6 +18,7 @@ pub mod ema;
 pub mod error;
 pub mod explain;
 pub mod frames;
+pub mod fused_cpu;
 pub mod inference;
 pub mod init;
 pub mod metrics;

@@ -5,6 +5,7 @@
 //! m̂, v̂ and decoupled weight decay λ (not applied to 1-D parameters: norms, biases, queries'
 //! scales).
 
+use crate::fused_cpu::{self, AdamWCoefficients, AdamWItem, RawF32};
 use crate::{Result, TrainError};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -73,6 +74,8 @@ pub struct AdamW {
     params: Vec<Param>,
     /// Optimizer steps taken.
     pub step: u64,
+    /// Update contiguous f32 CPU parameters with [`fused_cpu`]'s loops instead of tensor ops.
+    fused_cpu: bool,
 }
 
 impl AdamW {
@@ -103,7 +106,14 @@ impl AdamW {
             cfg,
             params: out,
             step: 0,
+            fused_cpu: true,
         })
+    }
+
+    /// Whether CPU f32 parameters are updated by one fused loop each (the default) or by
+    /// libtorch ops like every other parameter; both compute the same formula (tests compare).
+    pub fn set_fused_cpu(&mut self, on: bool) {
+        self.fused_cpu = on;
     }
 
     pub fn len(&self) -> usize {
@@ -132,26 +142,35 @@ impl AdamW {
     /// norm before clipping.
     pub fn clip_grad_norm(&self, max: Option<f64>) -> Result<f64> {
         let _guard = tch::no_grad_guard();
-        let mut sq = 0.0;
-        for p in &self.params {
-            let g = p.tensor.grad();
-            if g.defined() {
-                sq += g
-                    .f_to_kind(Kind::Double)?
-                    .f_square()?
-                    .f_sum(Kind::Double)?
-                    .double_value(&[]);
-            }
+        let grads: Vec<Tensor> = self
+            .params
+            .iter()
+            .map(|p| p.tensor.grad())
+            .filter(Tensor::defined)
+            .collect();
+        let (raw, other): (Vec<&Tensor>, Vec<&Tensor>) = grads
+            .iter()
+            .partition(|g| self.fused_cpu && RawF32::of(g).is_some());
+        let raw_views = || raw.iter().filter_map(|g| RawF32::of(g)).collect::<Vec<_>>();
+        // SAFETY: `grads` keeps every gradient alive; each is a separate tensor, and nothing
+        // else touches them during the call
+        let mut sq = unsafe { fused_cpu::sum_of_squares(raw_views()) };
+        for g in &other {
+            sq += g
+                .f_to_kind(Kind::Double)?
+                .f_square()?
+                .f_sum(Kind::Double)?
+                .double_value(&[]);
         }
         let norm = sq.sqrt();
         if let Some(max) = max {
             if norm > max && norm.is_finite() {
                 let scale = max / (norm + 1e-6);
-                for p in &self.params {
-                    let mut g = p.tensor.grad();
-                    if g.defined() {
-                        let _ = g.f_mul_scalar_(scale)?;
-                    }
+                // SAFETY: as above
+                let scale32 = scale as f32;
+                unsafe { fused_cpu::apply(raw_views(), |g| g * scale32) };
+                for g in other {
+                    let _ = g.shallow_clone().f_mul_scalar_(scale)?;
                 }
             }
         }
@@ -165,6 +184,9 @@ impl AdamW {
         let t = self.step as i32;
         let (b1, b2, eps) = (self.cfg.beta1, self.cfg.beta2, self.cfg.eps);
         let (c1, c2) = (1.0 - b1.powi(t), 1.0 - b2.powi(t));
+        // the gradients are held here until the fused loops have returned
+        let mut grads = Vec::with_capacity(self.params.len());
+        let mut fused = Vec::with_capacity(self.params.len());
         for p in &mut self.params {
             let g = p.tensor.grad();
             if !g.defined() {
@@ -172,20 +194,53 @@ impl AdamW {
             }
             let group = &self.cfg.groups[p.group];
             let lr = group.lr * lr_factor;
+            let weight_decay = if group.weight_decay > 0.0 && p.tensor.dim() > 1 {
+                group.weight_decay
+            } else {
+                0.0
+            };
+            if self.fused_cpu {
+                let raw = (
+                    RawF32::of(&p.tensor),
+                    RawF32::of(&g),
+                    RawF32::of(&p.m),
+                    RawF32::of(&p.v),
+                );
+                if let (Some(param), Some(grad), Some(m), Some(v)) = raw {
+                    fused.push(AdamWItem {
+                        param,
+                        grad,
+                        m,
+                        v,
+                        coef: AdamWCoefficients {
+                            beta1: b1 as f32,
+                            beta2: b2 as f32,
+                            one_minus_beta1: (1.0 - b1) as f32,
+                            one_minus_beta2: (1.0 - b2) as f32,
+                            eps: eps as f32,
+                            c1: c1 as f32,
+                            c2: c2 as f32,
+                            lr: lr as f32,
+                            weight_decay: weight_decay as f32,
+                        },
+                    });
+                    grads.push(g);
+                    continue;
+                }
+            }
             let g = g.f_to_kind(Kind::Float)?;
             p.m = p.m.f_mul_scalar(b1)?.f_add(&g.f_mul_scalar(1.0 - b1)?)?;
             p.v =
                 p.v.f_mul_scalar(b2)?
                     .f_add(&g.f_square()?.f_mul_scalar(1.0 - b2)?)?;
-            let update =
+            let mut update =
                 p.m.f_div_scalar(c1)?
                     .f_div(&p.v.f_div_scalar(c2)?.f_sqrt()?.f_add_scalar(eps)?)?;
-            let mut update = update;
-            if group.weight_decay > 0.0 && p.tensor.dim() > 1 {
+            if weight_decay > 0.0 {
                 update = update.f_add(
                     &p.tensor
                         .f_to_kind(Kind::Float)?
-                        .f_mul_scalar(group.weight_decay)?,
+                        .f_mul_scalar(weight_decay)?,
                 )?;
             }
             let new = p
@@ -194,6 +249,11 @@ impl AdamW {
                 .f_sub(&update.f_mul_scalar(lr)?)?;
             p.tensor.f_copy_(&new.f_to_kind(p.tensor.kind())?)?;
         }
+        // SAFETY: parameters, moments and the gradients in `grads` are live, distinct tensors
+        // (the moments are made per parameter, a gradient is its parameter's own), and nothing
+        // else runs on them until this returns
+        unsafe { fused_cpu::adamw(fused) };
+        drop(grads);
         Ok(())
     }
 

@@ -73,6 +73,89 @@ fn adamw_matches_libtorch() {
     assert!(d < 1e-6, "max |Δ| {d}");
 }
 
+/// The fused CPU loops (the default) against the same update written as libtorch ops: several
+/// groups, a 1-D parameter (no weight decay), clipping, and a parameter big enough that the
+/// loops run on several threads.
+#[test]
+fn fused_and_tensor_adamw_agree() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    tch::manual_seed(3);
+    let shapes: [&[i64]; 4] = [&[700, 1024], &[33, 7], &[64], &[5, 5]];
+    let inits: Vec<Tensor> = shapes
+        .iter()
+        .map(|s| Tensor::randn(*s, (Kind::Float, Device::Cpu)))
+        .collect();
+    let cfg = AdamWConfig {
+        beta1: 0.9,
+        beta2: 0.95,
+        eps: 1e-8,
+        groups: vec![
+            GroupConfig {
+                lr: 1e-3,
+                weight_decay: 0.01,
+            },
+            GroupConfig {
+                lr: 5e-2,
+                weight_decay: 0.1,
+            },
+        ],
+    };
+    let make = |fused: bool| {
+        let params: Vec<Tensor> = inits
+            .iter()
+            .map(|t| t.copy().set_requires_grad(true))
+            .collect();
+        let named = params
+            .iter()
+            .enumerate()
+            .map(|(i, t)| (format!("p{i}"), t.shallow_clone(), i % 2))
+            .collect();
+        let mut opt = AdamW::new(named, cfg.clone()).unwrap();
+        opt.set_fused_cpu(fused);
+        (params, opt)
+    };
+    let (fused_params, mut fused) = make(true);
+    let (tensor_params, mut tensor) = make(false);
+    let mut norms = Vec::new();
+    for step in 0..5 {
+        for (params, opt) in [(&fused_params, &mut fused), (&tensor_params, &mut tensor)] {
+            opt.zero_grad();
+            let loss = params
+                .iter()
+                .map(|p| (p * (step as f64 + 1.0)).sin().sum(Kind::Float))
+                .fold(Tensor::zeros([], (Kind::Float, Device::Cpu)), |a, b| a + b);
+            loss.backward();
+            norms.push(opt.clip_grad_norm(Some(10.0)).unwrap());
+            opt.step(0.5).unwrap();
+        }
+        let (a, b) = (norms[norms.len() - 2], norms[norms.len() - 1]);
+        assert!(
+            (a - b).abs() <= 1e-9 * b,
+            "step {step}: grad norms {a} vs {b}"
+        );
+        assert!(a > 10.0, "the clip is exercised (norm {a})");
+    }
+    for (i, (f, t)) in fused_params.iter().zip(&tensor_params).enumerate() {
+        let d = (f - t).abs().max().double_value(&[]);
+        let moved = (f - &inits[i]).abs().max().double_value(&[]);
+        let size = t.abs().max().double_value(&[]);
+        println!("parameter {i}: fused vs tensor ops max |Δ| {d:e}, moved {moved:e}");
+        // a few f32 roundings of the largest weight; the update itself is 100x that at least
+        assert!(
+            d <= 4.0 * f32::EPSILON as f64 * size,
+            "parameter {i}: max |Δ| {d}"
+        );
+        assert!(
+            moved > 100.0 * d.max(f32::EPSILON as f64),
+            "parameter {i} moved {moved}"
+        );
+    }
+    for ((name, a), (_, b)) in fused.state().iter().zip(tensor.state().iter()) {
+        let d = (a - b).abs().max().double_value(&[]);
+        assert!(d <= 1e-6, "optimizer state {name}: max |Δ| {d}");
+    }
+}
+
 #[test]
 fn groups_frozen_parameters_and_clipping() {
     let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
