@@ -207,6 +207,18 @@ impl AdamW {
                     RawF32::of(&p.v),
                 );
                 if let (Some(param), Some(grad), Some(m), Some(v)) = raw {
+                    // one length for all four: autograd and `load_state` keep the shapes, so a
+                    // mismatch is a bug, reported before the loops could read past an end
+                    let n = param.len();
+                    if grad.len() != n || m.len() != n || v.len() != n {
+                        return Err(TrainError::Input(format!(
+                            "parameter `{}` has {n} values but its gradient / moments have {} / {} / {}",
+                            p.name,
+                            grad.len(),
+                            m.len(),
+                            v.len()
+                        )));
+                    }
                     fused.push(AdamWItem {
                         param,
                         grad,
