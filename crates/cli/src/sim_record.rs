@@ -253,15 +253,9 @@ pub fn run(args: &RecordArgs) -> Result<()> {
                 next += 1;
             }
         }
-        // a recording thread that stopped early sent the error that stopped it
-        match early.into_values().next() {
-            Some((_, Err(e))) => Err(e),
-            _ if next < episodes.len() => Err(anyhow::anyhow!(
-                "recording stopped after {next} of {} episodes",
-                episodes.len()
-            )),
-            _ => Ok(()),
-        }
+        // a thread that failed sent its error, which the loop returned when its turn came; one
+        // that panicked makes the scope panic
+        Ok(())
     })?;
     bar.finish_and_clear();
     let info = writer.finish()?;

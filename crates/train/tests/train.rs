@@ -31,6 +31,19 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
+/// AdamW with betas (0.9, 0.95), ε 1e-8 and one group per `(lr, weight_decay)`.
+fn adamw_config(groups: &[(f64, f64)]) -> AdamWConfig {
+    AdamWConfig {
+        beta1: 0.9,
+        beta2: 0.95,
+        eps: 1e-8,
+        groups: groups
+            .iter()
+            .map(|&(lr, weight_decay)| GroupConfig { lr, weight_decay })
+            .collect(),
+    }
+}
+
 #[test]
 fn adamw_matches_libtorch() {
     let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
@@ -40,15 +53,7 @@ fn adamw_matches_libtorch() {
     let ours_p = init.copy().set_requires_grad(true);
     let mut ours = AdamW::new(
         vec![("w".into(), ours_p.shallow_clone(), 0)],
-        AdamWConfig {
-            beta1: 0.9,
-            beta2: 0.95,
-            eps: 1e-8,
-            groups: vec![GroupConfig {
-                lr: 0.01,
-                weight_decay: 0.1,
-            }],
-        },
+        adamw_config(&[(0.01, 0.1)]),
     )
     .unwrap();
     let vs = tch::nn::VarStore::new(Device::Cpu);
@@ -85,21 +90,7 @@ fn fused_and_tensor_adamw_agree() {
         .iter()
         .map(|s| Tensor::randn(*s, (Kind::Float, Device::Cpu)))
         .collect();
-    let cfg = AdamWConfig {
-        beta1: 0.9,
-        beta2: 0.95,
-        eps: 1e-8,
-        groups: vec![
-            GroupConfig {
-                lr: 1e-3,
-                weight_decay: 0.01,
-            },
-            GroupConfig {
-                lr: 5e-2,
-                weight_decay: 0.1,
-            },
-        ],
-    };
+    let cfg = adamw_config(&[(1e-3, 0.01), (5e-2, 0.1)]);
     let make = |fused: bool| {
         let params: Vec<Tensor> = inits
             .iter()
@@ -162,21 +153,7 @@ fn groups_frozen_parameters_and_clipping() {
     let a = Tensor::ones([3, 3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
     let b = Tensor::ones([3, 3], (Kind::Float, Device::Cpu)).set_requires_grad(true);
     let frozen = Tensor::ones([3, 3], (Kind::Float, Device::Cpu));
-    let cfg = AdamWConfig {
-        beta1: 0.9,
-        beta2: 0.95,
-        eps: 1e-8,
-        groups: vec![
-            GroupConfig {
-                lr: 0.0,
-                weight_decay: 0.0,
-            },
-            GroupConfig {
-                lr: 0.1,
-                weight_decay: 0.0,
-            },
-        ],
-    };
+    let cfg = adamw_config(&[(0.0, 0.0), (0.1, 0.0)]);
     let mut opt = AdamW::new(
         vec![
             ("a".into(), a.shallow_clone(), 0),
