@@ -22,8 +22,8 @@ pub struct DemoArgs {
     /// Camera image side in pixels (recording, training and evaluation).
     #[arg(long, default_value_t = 64)]
     pub resolution: u32,
-    /// Training steps per variant (2,200 keeps the default run under 20 minutes on 2 cores:
-    /// 19.7 min measured, 2,400 took 21.1; their scores differ within seed noise, README
+    /// Training steps per variant (the whole default run took 14.7–21.4 min on 2-core machines
+    /// whose speed varies by 1.5x; 2,400 steps scored within seed noise of 2,200, README
     /// "The demo").
     #[arg(long, default_value_t = 2200)]
     pub steps: u64,
@@ -56,7 +56,8 @@ pub struct DemoArgs {
     #[arg(long)]
     pub ablation: bool,
     /// Variants trained and evaluated side by side, each in its own `dualcot` child process on
-    /// one thread (use the machine's core count for `--ablation`); 1 runs in this process.
+    /// one thread with one copy of the policy (`optim.data_parallel = 1`, so not the demo's own
+    /// recipe); 1 trains them one after another in this process, as the demo trains `both`.
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
     /// Extra training config overrides (`key=value`, as `dualcot train --set`).
