@@ -35,6 +35,12 @@ pub struct DemoArgs {
     /// "The demo"), at twice the queries.
     #[arg(long, default_value_t = 2)]
     pub replan: usize,
+    /// Temporal ensembling of the overlapping chunks at evaluation (`sim eval --ensemble`):
+    /// each executed action is the mean of every chunk's prediction for that step, weighted
+    /// exp(-DECAY * age in steps). Off when omitted: at 1 it moved eight checkpoints by
+    /// +1.7 ± 1.2 points, within the evaluation's noise (README, "The demo").
+    #[arg(long, value_name = "DECAY")]
+    pub ensemble: Option<f32>,
     /// Overrides every suite's episode step budget (short smoke runs).
     #[arg(long)]
     pub eval_max_steps: Option<usize>,
@@ -216,6 +222,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         episodes_per_task: args.eval_episodes,
         seed: eval_seed,
         replan: args.replan,
+        ensemble: args.ensemble,
         batch: EVAL_BATCH,
         renderer: sim::Renderer {
             width: args.resolution,
@@ -320,11 +327,13 @@ pub fn run(args: &DemoArgs) -> Result<()> {
 
     println!(
         "\nSuccess rate (%) on the embedded benchmark, {} episodes per task from initial states \
-         {}.. (mod {}), a new chunk every {} actions, seed {}:\n",
+         {}.. (mod {}), a new chunk every {} actions{}, seed {}:\n",
         args.eval_episodes,
         eval.seed % sim::INIT_STATES as u64,
         sim::INIT_STATES,
         args.replan,
+        args.ensemble
+            .map_or_else(String::new, |d| format!(" (temporal ensemble, decay {d})")),
         args.seed
     );
     let (expert, random) = (Rates::of(&expert), Rates::of(&random));
@@ -495,6 +504,9 @@ fn variant_in_children(
         .args(["--res", &args.resolution.to_string()])
         .arg("--out")
         .arg(args.out.join(format!("report-{name}")));
+    if let Some(decay) = args.ensemble {
+        eval.args(["--ensemble", &decay.to_string()]);
+    }
     if let Some(m) = args.eval_max_steps {
         eval.args(["--max-steps", &m.to_string()]);
     }

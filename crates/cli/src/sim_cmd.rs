@@ -51,6 +51,11 @@ pub enum SimCommand {
         /// Actions executed from each chunk before the policy is queried again.
         #[arg(long, default_value_t = 8)]
         replan: usize,
+        /// Temporal ensembling: execute the mean of every chunk's prediction for a step,
+        /// weighted exp(-DECAY * age in steps), instead of the newest chunk alone (at 1 with
+        /// `--replan 2` the newest chunk carries 87 %; 0 is the plain mean). Off when omitted.
+        #[arg(long, value_name = "DECAY")]
+        ensemble: Option<f32>,
         /// Consecutive episodes of a suite run in lockstep, their observations batched into
         /// one forward pass (checkpoint policies; the others run one at a time). Sampling
         /// noise is drawn per batch, so only 1 reproduces a `--server` run exactly.
@@ -116,6 +121,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             episodes,
             seed,
             replan,
+            ensemble,
             batch,
             res,
             max_steps,
@@ -156,6 +162,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 episodes_per_task: episodes,
                 seed,
                 replan,
+                ensemble,
                 batch,
                 renderer: sim::Renderer::new(res, res)?,
                 max_steps,

@@ -524,6 +524,67 @@ fn inference_stages_compose_to_predict() {
     assert!(whole.equal(&staged), "AR-CoT: staged chunk differs");
 }
 
+/// Batched inference (what `sim eval --batch` and a serving batch do) reads each sample as if it
+/// were alone: the shorter instruction's row is right-padded, and neither the padding nor the
+/// other sample may reach its hidden states, its queries or its action chunk.
+#[test]
+fn a_sample_in_a_batch_is_read_as_if_alone() {
+    let _rng = rng_lock();
+    let b = two_samples();
+    let short = &b.obs[..1];
+    assert!(b.obs[0].instruction_ids.len() < b.obs[1].instruction_ids.len());
+    let policy = build(CotMode::Both, 3);
+    let (pair, alone) = tch::no_grad(|| {
+        (
+            policy.encode(&b.obs).unwrap(),
+            policy.encode(short).unwrap(),
+        )
+    });
+    let len = alone.h_vlm.size()[1];
+    assert!(
+        pair.h_vlm.size()[1] > len,
+        "the pair's rows are padded to the longer one"
+    );
+    let diff = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]);
+    let h = pair.h_vlm.get(0).narrow(0, 0, len);
+    assert!(
+        diff(&h, &alone.h_vlm.get(0)) < 1e-4,
+        "H_vlm of the short sample moved"
+    );
+    for (name, p, a) in [
+        ("H_vis", &pair.h_vis, &alone.h_vis),
+        ("H_lin", &pair.h_lin, &alone.h_lin),
+    ] {
+        let (p, a) = (p.as_ref().unwrap(), a.as_ref().unwrap());
+        assert!(
+            diff(&p.get(0), &a.get(0)) < 1e-4,
+            "{name} of the short sample moved"
+        );
+    }
+    // the action head with the same noise: the pair's context vs the sample's own
+    let noise = Tensor::randn([1, HORIZON, ACTION_DIM], (Kind::Float, Device::Cpu));
+    let t = Tensor::full([1], 0.3, (Kind::Float, Device::Cpu));
+    let state = b.obs[0].state.as_ref().unwrap().unsqueeze(0);
+    let velocity = |enc: &policy::policy::Encoded, masked: bool| {
+        let h = enc.h_vlm.narrow(0, 0, 1);
+        let m = enc.mask.narrow(0, 0, 1);
+        tch::no_grad(|| {
+            policy
+                .action_head()
+                .velocity_uncached(&h, masked.then_some(&m), &noise, &t, Some(&state))
+                .unwrap()
+        })
+    };
+    let err = diff(&velocity(&pair, true), &velocity(&alone, true));
+    assert!(err < 1e-4, "the short sample's velocity moved by {err}");
+    // not vacuous: the pad rows hold hidden states that would move it without the mask
+    let unmasked = diff(&velocity(&pair, false), &velocity(&alone, true));
+    assert!(
+        unmasked > 1e-3,
+        "unmasked padding moved the velocity by only {unmasked}"
+    );
+}
+
 #[test]
 fn depth_patch_teacher_tiles_the_depth_map() {
     use policy::visual_cot::DepthPatchTeacher;

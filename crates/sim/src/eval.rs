@@ -2,6 +2,7 @@
 //! interval as LIBERO clients do. Success is the task predicate on the simulator state.
 
 use crate::agreement::{AgreementLog, AgreementSummary};
+use crate::ensemble::ChunkEnsemble;
 use crate::expert::Expert;
 use crate::grasps::{GraspLog, GraspSummary};
 use crate::policy::{Observation, Policy};
@@ -19,6 +20,10 @@ pub struct EvalConfig {
     pub seed: u64,
     /// Actions executed from each chunk before the policy is queried again (≥ 1).
     pub replan: usize,
+    /// Temporal ensembling of overlapping chunks ([`ChunkEnsemble`]): each executed action is
+    /// the mean of every chunk's prediction for that step, weighted `exp(−decay · age)`.
+    /// `None` executes the newest chunk as predicted.
+    pub ensemble: Option<f32>,
     /// Consecutive episodes of a suite (task by task) run in lockstep, their observations
     /// batched into one query (≥ 1; capped by the policy's [`Policy::max_batch`], which is 1
     /// for policies with per-episode state). A learned policy draws one noise tensor per
@@ -39,6 +44,7 @@ impl Default for EvalConfig {
             episodes_per_task: 10,
             seed: 0,
             replan: 8,
+            ensemble: None,
             batch: 1,
             renderer: Renderer::default(),
             max_steps: None,
@@ -122,6 +128,9 @@ pub struct EvalReport {
     pub policy: String,
     pub seed: u64,
     pub replan: usize,
+    /// The temporal-ensemble decay, when on (absent in older reports: off).
+    #[serde(default)]
+    pub ensemble: Option<f32>,
     /// Episodes per batched query (absent in older reports: 1).
     #[serde(default = "one")]
     pub batch: usize,
@@ -153,10 +162,12 @@ impl EvalReport {
     /// A markdown table: one row per task, a summary row per suite, and the overall rate.
     pub fn markdown(&self) -> String {
         let mut s = format!(
-            "# Evaluation: policy `{}` (seed {}, replan {}{})\n\n| suite | task | instruction | success | sub-tasks done | episodes | mean steps |\n|---|---|---|---|---|---|---|\n",
+            "# Evaluation: policy `{}` (seed {}, replan {}{}{})\n\n| suite | task | instruction | success | sub-tasks done | episodes | mean steps |\n|---|---|---|---|---|---|---|\n",
             self.policy,
             self.seed,
             self.replan,
+            self.ensemble
+                .map_or_else(String::new, |d| format!(", temporal ensemble decay {d}")),
             if self.batch > 1 {
                 format!(", {} episodes per batch", self.batch)
             } else {
@@ -267,6 +278,9 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
         return Err(SimError::Config(
             "replan interval must be at least 1".into(),
         ));
+    }
+    if let Some(decay) = cfg.ensemble {
+        ChunkEnsemble::new(decay)?;
     }
     if cfg.batch == 0 {
         return Err(SimError::Config(
@@ -406,6 +420,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
         policy: policy.name().to_string(),
         seed: cfg.seed,
         replan: cfg.replan,
+        ensemble: cfg.ensemble,
         batch,
         suites,
         episodes,
@@ -445,6 +460,7 @@ struct Running<'t> {
     success: bool,
     subtasks_done: usize,
     max_steps: usize,
+    ensemble: Option<ChunkEnsemble>,
 }
 
 impl<'t> Running<'t> {
@@ -453,6 +469,7 @@ impl<'t> Running<'t> {
         init: usize,
         max_steps: usize,
         keep_frames: bool,
+        ensemble: Option<f32>,
     ) -> Result<Self, SimError> {
         let world = task.initial_state(init)?;
         Ok(Self {
@@ -466,6 +483,7 @@ impl<'t> Running<'t> {
             frames: keep_frames.then(Vec::new),
             every: (max_steps / 12).max(1),
             max_steps,
+            ensemble: ensemble.map(ChunkEnsemble::new).transpose()?,
         })
     }
 
@@ -494,14 +512,23 @@ impl<'t> Running<'t> {
         obs
     }
 
-    /// Execute the first `replan` actions of `chunk`, or fewer if the episode ends.
+    /// Execute the first `replan` actions of `chunk` (ensembled with the earlier chunks'
+    /// predictions when on), or fewer if the episode ends.
     fn execute(
         &mut self,
         chunk: &[Action],
         replan: usize,
         renderer: &Renderer,
     ) -> Result<(), SimError> {
-        for a in chunk.iter().take(replan) {
+        let query_step = self.world.steps;
+        if let Some(e) = &mut self.ensemble {
+            e.push(query_step, chunk);
+        }
+        for (k, predicted) in chunk.iter().take(replan).enumerate() {
+            let a = &match &self.ensemble {
+                Some(e) => e.action_at(query_step + k),
+                None => *predicted,
+            };
             if let Some(frames) = &mut self.frames {
                 if self.world.steps.is_multiple_of(self.every) {
                     frames.push(renderer.render(&self.world, View::Agent).0);
@@ -551,7 +578,7 @@ fn run_episodes(
     let mut runs = Vec::with_capacity(starts.len());
     for &(task, init, keep) in starts {
         policy.reset(&task.instruction)?;
-        runs.push(Running::start(task, init, max_steps, keep)?);
+        runs.push(Running::start(task, init, max_steps, keep, cfg.ensemble)?);
     }
     let images = policy.needs_images();
     loop {
