@@ -46,7 +46,7 @@ impl ChunkEnsemble {
             .chunks
             .last()
             .map_or(0, |(s, _)| step.saturating_sub(*s));
-        let mut sum = [0.0f32; 7];
+        let mut sum = Action::default();
         let mut weights = 0.0f32;
         for (start, chunk) in &self.chunks {
             let Some(age) = step.checked_sub(*start) else {

@@ -279,9 +279,8 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
             "replan interval must be at least 1".into(),
         ));
     }
-    if let Some(decay) = cfg.ensemble {
-        ChunkEnsemble::new(decay)?;
-    }
+    // validated once here; every episode starts from an empty copy
+    let ensemble = cfg.ensemble.map(ChunkEnsemble::new).transpose()?;
     if cfg.batch == 0 {
         return Err(SimError::Config(
             "evaluation batch must be at least 1 episode".into(),
@@ -335,7 +334,7 @@ pub fn evaluate(policy: &mut dyn Policy, cfg: &EvalConfig) -> Result<EvalReport,
                     )
                 })
                 .collect();
-            let runs = run_episodes(policy, &starts, max_steps, cfg)?;
+            let runs = run_episodes(policy, &starts, max_steps, ensemble.as_ref(), cfg)?;
             for (&(t, e), run) in group.iter().zip(runs) {
                 let (task, init) = (&tasks[t], init_of(e));
                 let keep = planned(task, e, kept);
@@ -469,7 +468,7 @@ impl<'t> Running<'t> {
         init: usize,
         max_steps: usize,
         keep_frames: bool,
-        ensemble: Option<f32>,
+        ensemble: Option<ChunkEnsemble>,
     ) -> Result<Self, SimError> {
         let world = task.initial_state(init)?;
         Ok(Self {
@@ -483,7 +482,7 @@ impl<'t> Running<'t> {
             frames: keep_frames.then(Vec::new),
             every: (max_steps / 12).max(1),
             max_steps,
-            ensemble: ensemble.map(ChunkEnsemble::new).transpose()?,
+            ensemble,
         })
     }
 
@@ -568,17 +567,25 @@ impl<'t> Running<'t> {
 
 /// Run one episode per `(task, initial state, keep frames)` in lockstep: at every query the
 /// observations of the episodes still running go to the policy together, and each executes
-/// its own chunk. `reset` is called for each at its start.
+/// its own chunk. `reset` is called for each at its start; each gets its own copy of the empty
+/// `ensemble`, when on.
 fn run_episodes(
     policy: &mut dyn Policy,
     starts: &[(&crate::task::Task, usize, bool)],
     max_steps: usize,
+    ensemble: Option<&ChunkEnsemble>,
     cfg: &EvalConfig,
 ) -> Result<Vec<EpisodeRun>, SimError> {
     let mut runs = Vec::with_capacity(starts.len());
     for &(task, init, keep) in starts {
         policy.reset(&task.instruction)?;
-        runs.push(Running::start(task, init, max_steps, keep, cfg.ensemble)?);
+        runs.push(Running::start(
+            task,
+            init,
+            max_steps,
+            keep,
+            ensemble.cloned(),
+        )?);
     }
     let images = policy.needs_images();
     loop {
