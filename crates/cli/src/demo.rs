@@ -23,16 +23,16 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 64)]
     pub resolution: u32,
     /// Training steps per variant (the whole default run took 14.7–21.4 min on 2-core machines
-    /// whose speed varies by 1.5x; 2,400 steps scored within seed noise of 2,200, README
-    /// "The demo").
+    /// whose speed varies by 1.5x; 2,400 steps scored within seed noise of 2,200,
+    /// docs/demo-experiments.md).
     #[arg(long, default_value_t = 2200)]
     pub steps: u64,
     /// Evaluation episodes per task.
     #[arg(long, default_value_t = 5)]
     pub eval_episodes: usize,
     /// Actions executed from each predicted chunk (8) before the policy is queried again.
-    /// Every 2 actions the policy corrects its own misses twice as often as at 4 (README,
-    /// "The demo"), at twice the queries.
+    /// Every 2 actions the policy corrects its own misses twice as often as at 4
+    /// (docs/demo-experiments.md), at twice the queries.
     #[arg(long, default_value_t = 2)]
     pub replan: usize,
     /// Temporal ensembling of the overlapping chunks at evaluation (`sim eval --ensemble`):
