@@ -109,6 +109,8 @@ fn row_label(mode: CotMode) -> &'static str {
 struct Rates {
     suites: Vec<SuiteRate>,
     overall: f64,
+    /// Per suite whose tasks have several sub-tasks (`long`), how far the episodes got.
+    chains: Vec<(String, sim::ChainCounts)>,
 }
 
 /// One suite's success rate, and the episodes solved and run that it comes from.
@@ -140,6 +142,12 @@ impl Rates {
                 })
                 .collect(),
             overall: f64::from(report.overall),
+            chains: report
+                .subtask_chains()
+                .into_iter()
+                .filter(|(_, task, _)| task.is_none())
+                .map(|(suite, _, counts)| (suite.name().to_string(), counts))
+                .collect(),
         }
     }
 
@@ -347,6 +355,11 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     for (mode, r) in &results {
         println!("{}", versus_random(row_label(*mode), r, &random));
     }
+    for (mode, r) in &results {
+        for (suite, counts) in &r.chains {
+            println!("{}", chain_line(row_label(*mode), suite, counts));
+        }
+    }
     println!(
         "\nreports in {}/report-*; wall time {:.1} min",
         args.out.display(),
@@ -455,6 +468,22 @@ fn versus_random(label: &str, r: &Rates, random: &Rates) -> String {
     )
 }
 
+/// Where a suite's chains of sub-tasks break, in one line (the report has it per task).
+fn chain_line(label: &str, suite: &str, c: &sim::ChainCounts) -> String {
+    let mut links = Vec::new();
+    let mut before = c.episodes;
+    for (k, &n) in c.reached.iter().enumerate() {
+        let ordinal = sim::chain::ordinal(k + 1);
+        links.push(if k == 0 {
+            format!("{ordinal} sub-task done in {n} of {before} episodes")
+        } else {
+            format!("the {ordinal} in {n} of those {before}")
+        });
+        before = n;
+    }
+    format!("{label} on {suite}: {}", links.join(", "))
+}
+
 /// One variant as `dualcot train` then `dualcot sim eval --json` child processes on one thread
 /// each; their output is kept in the variant's directory.
 fn variant_in_children(
@@ -541,7 +570,24 @@ mod tests {
             })
             .collect();
         let overall = suites.iter().map(|s| s.rate).sum::<f64>() / suites.len() as f64;
-        Rates { suites, overall }
+        Rates {
+            suites,
+            overall,
+            chains: vec![],
+        }
+    }
+
+    #[test]
+    fn the_chain_line_follows_each_link_from_the_one_before() {
+        let c = sim::ChainCounts {
+            episodes: 30,
+            reached: vec![13, 2, 0],
+        };
+        assert_eq!(
+            chain_line("DualCoT (both)", "long", &c),
+            "DualCoT (both) on long: 1st sub-task done in 13 of 30 episodes, the 2nd in 2 of \
+             those 13, the 3rd in 0 of those 2"
+        );
     }
 
     #[test]

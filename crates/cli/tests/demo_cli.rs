@@ -55,6 +55,12 @@ fn smoke_demo(out: &Path, extra: &[&str]) -> String {
         stdout.contains("DualCoT (both) against random, one-sided Fisher exact p: spatial "),
         "no comparison with random in:\n{stdout}"
     );
+    // one episode per task: 6 of `long`, whose chains have up to three links
+    assert!(
+        stdout.contains("DualCoT (both) on long: 1st sub-task done in ")
+            && stdout.contains(" of 6 episodes, the 2nd in "),
+        "no sub-task chain for long in:\n{stdout}"
+    );
     stdout.into_owned()
 }
 

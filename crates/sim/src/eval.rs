@@ -203,6 +203,12 @@ impl EvalReport {
             self.grasp_table(),
             self.agreement_table()
         );
+        let chains = self.chain_table();
+        if !chains.is_empty() {
+            s += &format!(
+                "\n## Sub-task chains\n\nEpisodes with at least k sub-tasks done, and the share of those with k − 1 done that got the k-th done too:\n\n{chains}"
+            );
+        }
         s
     }
 

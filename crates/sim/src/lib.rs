@@ -13,6 +13,7 @@ pub const SIM_VERSION: u32 = 2;
 
 pub mod agreement;
 pub mod bench;
+pub mod chain;
 pub mod ensemble;
 pub mod episode;
 pub mod eval;
@@ -27,6 +28,7 @@ pub mod task;
 pub mod world;
 
 pub use agreement::{AgreementLog, AgreementSummary};
+pub use chain::ChainCounts;
 pub use ensemble::ChunkEnsemble;
 pub use episode::{record_episode, Episode, Frame, RecordOptions};
 pub use eval::{evaluate, EpisodeResult, EvalConfig, EvalReport, SuiteResult, TaskResult};
