@@ -470,17 +470,19 @@ fn versus_random(label: &str, r: &Rates, random: &Rates) -> String {
 
 /// Where a suite's chains of sub-tasks break, in one line (the report has it per task).
 fn chain_line(label: &str, suite: &str, c: &sim::ChainCounts) -> String {
-    let mut links = Vec::new();
-    let mut before = c.episodes;
-    for (k, &n) in c.reached.iter().enumerate() {
-        let ordinal = sim::chain::ordinal(k + 1);
-        links.push(if k == 0 {
-            format!("{ordinal} sub-task done in {n} of {before} episodes")
-        } else {
-            format!("the {ordinal} in {n} of those {before}")
-        });
-        before = n;
-    }
+    let links: Vec<String> = c
+        .links
+        .iter()
+        .enumerate()
+        .map(|(k, &(n, of))| {
+            let ordinal = sim::chain::ordinal(k + 1);
+            if k == 0 {
+                format!("{ordinal} sub-task done in {n} of {of} episodes")
+            } else {
+                format!("the {ordinal} in {n} of the {of} that got to it")
+            }
+        })
+        .collect();
     format!("{label} on {suite}: {}", links.join(", "))
 }
 
@@ -581,12 +583,12 @@ mod tests {
     fn the_chain_line_follows_each_link_from_the_one_before() {
         let c = sim::ChainCounts {
             episodes: 30,
-            reached: vec![13, 2, 0],
+            links: vec![(13, 30), (2, 13), (0, 1)],
         };
         assert_eq!(
             chain_line("DualCoT (both)", "long", &c),
-            "DualCoT (both) on long: 1st sub-task done in 13 of 30 episodes, the 2nd in 2 of \
-             those 13, the 3rd in 0 of those 2"
+            "DualCoT (both) on long: 1st sub-task done in 13 of 30 episodes, the 2nd in 2 of the \
+             13 that got to it, the 3rd in 0 of the 1 that got to it"
         );
     }
 

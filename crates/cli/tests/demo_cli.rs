@@ -58,7 +58,8 @@ fn smoke_demo(out: &Path, extra: &[&str]) -> String {
     // one episode per task: 6 of `long`, whose chains have up to three links
     assert!(
         stdout.contains("DualCoT (both) on long: 1st sub-task done in ")
-            && stdout.contains(" of 6 episodes, the 2nd in "),
+            && stdout.contains(" of 6 episodes, the 2nd in ")
+            && stdout.contains(" that got to it"),
         "no sub-task chain for long in:\n{stdout}"
     );
     stdout.into_owned()

@@ -10,32 +10,37 @@ use crate::Suite;
 #[derive(Clone, Debug, PartialEq)]
 pub struct ChainCounts {
     pub episodes: usize,
-    /// `reached[k]`: episodes with at least k + 1 sub-tasks done.
-    pub reached: Vec<usize>,
+    /// `links[k] = (done, of)`: of the `of` episodes that had sub-task k + 1 to do next (the
+    /// first k done, and a task with more than k sub-tasks), `done` got it done too. Over a
+    /// suite, a later link counts only the tasks that have it.
+    pub links: Vec<(usize, usize)>,
 }
 
 impl ChainCounts {
-    fn of<'a>(episodes: impl Iterator<Item = &'a EpisodeResult>, subtasks: usize) -> Self {
+    fn of<'a>(episodes: impl Iterator<Item = &'a EpisodeResult>, longest: usize) -> Self {
         let mut c = ChainCounts {
             episodes: 0,
-            reached: vec![0; subtasks],
+            links: vec![(0, 0); longest],
         };
         for e in episodes {
             c.episodes += 1;
-            for k in 0..e.subtasks_done.min(subtasks) {
-                c.reached[k] += 1;
+            for (k, link) in c.links.iter_mut().enumerate().take(e.subtasks) {
+                if e.subtasks_done >= k {
+                    link.1 += 1;
+                    if e.subtasks_done > k {
+                        link.0 += 1;
+                    }
+                }
             }
         }
         c
     }
 
-    /// Cell k of the table: the count and, past the first, the share of the episodes that got
-    /// sub-task k − 1 done (the chain's conversion at that link).
+    /// Cell k of the table: "done of of (share)"; "–" past the chain's end.
     fn cell(&self, k: usize) -> String {
-        match (self.reached.get(k), k) {
-            (None, _) => "–".into(),
-            (Some(&n), 0) => format!("{n} ({:.0}%)", percent(n, self.episodes)),
-            (Some(&n), _) => format!("{n} ({:.0}% of those)", percent(n, self.reached[k - 1])),
+        match self.links.get(k) {
+            None => "–".into(),
+            Some(&(n, of)) => format!("{n} of {of} ({:.0}%)", percent(n, of)),
         }
     }
 }
@@ -92,7 +97,7 @@ impl EvalReport {
     /// The chains as a markdown table (empty when no task has several sub-tasks).
     pub fn chain_table(&self) -> String {
         let rows = self.subtask_chains();
-        let width = rows.iter().map(|r| r.2.reached.len()).max().unwrap_or(0);
+        let width = rows.iter().map(|r| r.2.links.len()).max().unwrap_or(0);
         if width == 0 {
             return String::new();
         }
@@ -108,11 +113,7 @@ impl EvalReport {
                 Some(t) => (suite.name().to_string(), t.to_string()),
                 None => (format!("**{}**", suite.name()), "all".to_string()),
             };
-            s += &format!(
-                "| {suite} | {task} | {} | {} |",
-                c.reached.len(),
-                c.episodes
-            );
+            s += &format!("| {suite} | {task} | {} | {} |", c.links.len(), c.episodes);
             for k in 0..width {
                 s += &format!(" {} |", c.cell(k));
             }
@@ -192,11 +193,13 @@ mod tests {
                 Some(0),
                 ChainCounts {
                     episodes: 4,
-                    reached: vec![3, 1]
+                    links: vec![(3, 4), (1, 3)]
                 }
             )
         );
-        assert_eq!(rows[1].2.reached, vec![2, 1, 1]);
+        assert_eq!(rows[1].2.links, vec![(2, 2), (1, 2), (1, 1)]);
+        // over the suite the 3rd link counts task 2's episodes only: task 0's finished chain
+        // (2 of 2 done) had no 3rd sub-task to fail
         assert_eq!(
             rows[2],
             (
@@ -204,15 +207,14 @@ mod tests {
                 None,
                 ChainCounts {
                     episodes: 6,
-                    reached: vec![5, 2, 1]
+                    links: vec![(5, 6), (2, 5), (1, 1)]
                 }
             )
         );
         let table = r.chain_table();
-        assert!(table.contains("| long | 0 | 2 | 4 | 3 (75%) | 1 (33% of those) | – |"));
-        assert!(table.contains(
-            "| **long** | all | 3 | 6 | 5 (83%) | 2 (40% of those) | 1 (50% of those) |"
-        ));
+        assert!(table.contains("| long | 0 | 2 | 4 | 3 of 4 (75%) | 1 of 3 (33%) | – |"));
+        assert!(table
+            .contains("| **long** | all | 3 | 6 | 5 of 6 (83%) | 2 of 5 (40%) | 1 of 1 (100%) |"));
     }
 
     #[test]
@@ -229,6 +231,6 @@ mod tests {
     fn a_link_no_episode_reached_reads_zero_not_nan() {
         let r = report(vec![episode(Suite::Long, 1, 0, 2)]);
         let table = r.chain_table();
-        assert!(table.contains("| long | 1 | 2 | 1 | 0 (0%) | 0 (0% of those) |"));
+        assert!(table.contains("| long | 1 | 2 | 1 | 0 of 1 (0%) | 0 of 0 (0%) |"));
     }
 }

@@ -206,7 +206,7 @@ impl EvalReport {
         let chains = self.chain_table();
         if !chains.is_empty() {
             s += &format!(
-                "\n## Sub-task chains\n\nEpisodes with at least k sub-tasks done, and the share of those with k − 1 done that got the k-th done too:\n\n{chains}"
+                "\n## Sub-task chains\n\nPer task with several sub-tasks: of the episodes that had the k-th sub-task to do next (the ones before it done), how many got it done too:\n\n{chains}"
             );
         }
         s
