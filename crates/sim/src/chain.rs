@@ -17,13 +17,14 @@ pub struct ChainCounts {
 }
 
 impl ChainCounts {
-    fn of<'a>(episodes: impl Iterator<Item = &'a EpisodeResult>, longest: usize) -> Self {
+    /// The links of the longest chain among `episodes`.
+    fn of(episodes: &[&EpisodeResult]) -> Self {
+        let longest = episodes.iter().map(|e| e.subtasks).max().unwrap_or(0);
         let mut c = ChainCounts {
-            episodes: 0,
+            episodes: episodes.len(),
             links: vec![(0, 0); longest],
         };
         for e in episodes {
-            c.episodes += 1;
             for (k, link) in c.links.iter_mut().enumerate().take(e.subtasks) {
                 if e.subtasks_done >= k {
                     link.1 += 1;
@@ -69,27 +70,24 @@ impl EvalReport {
     pub fn subtask_chains(&self) -> Vec<(Suite, Option<usize>, ChainCounts)> {
         let mut rows = Vec::new();
         for suite in self.suites.iter().map(|s| s.suite) {
-            let of_suite = || self.episodes.iter().filter(move |e| e.suite == suite);
-            let longest = of_suite().map(|e| e.subtasks).max().unwrap_or(0);
-            if longest < 2 {
+            let of_suite: Vec<&EpisodeResult> =
+                self.episodes.iter().filter(|e| e.suite == suite).collect();
+            let total = ChainCounts::of(&of_suite);
+            if total.links.len() < 2 {
                 continue;
             }
-            let mut tasks: Vec<usize> = of_suite().map(|e| e.task_index).collect();
+            let mut tasks: Vec<usize> = of_suite.iter().map(|e| e.task_index).collect();
             tasks.sort_unstable();
             tasks.dedup();
             for t in tasks {
-                let n = of_suite()
+                let of_task: Vec<&EpisodeResult> = of_suite
+                    .iter()
+                    .copied()
                     .filter(|e| e.task_index == t)
-                    .map(|e| e.subtasks)
-                    .max()
-                    .unwrap_or(0);
-                rows.push((
-                    suite,
-                    Some(t),
-                    ChainCounts::of(of_suite().filter(|e| e.task_index == t), n),
-                ));
+                    .collect();
+                rows.push((suite, Some(t), ChainCounts::of(&of_task)));
             }
-            rows.push((suite, None, ChainCounts::of(of_suite(), longest)));
+            rows.push((suite, None, total));
         }
         rows
     }
