@@ -67,9 +67,14 @@ pub enum SimCommand {
         /// Step budget of every episode (default: each suite's own).
         #[arg(long)]
         max_steps: Option<usize>,
-        /// Write one JSON line per episode start and per query (step, state, chunk) here.
+        /// Write one JSON line per episode start and per query (step, state, chunk, and the
+        /// noise-free expert's CoT for the state reached) here.
         #[arg(long)]
         trace: Option<PathBuf>,
+        /// With --trace: also write the camera frames of every query here as PNGs
+        /// (e<episode>_s<step>_agent.png / _wrist.png), for `dualcot explain --image --wrist`.
+        #[arg(long, requires = "trace")]
+        trace_frames: Option<PathBuf>,
         /// Write report.md, report.json, summary.json, success.png and rollouts.png here.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -126,6 +131,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             res,
             max_steps,
             trace,
+            trace_frames,
             out,
             json,
         } => {
@@ -152,7 +158,11 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 (None, name) => sim::make_policy(name.as_deref().unwrap_or("expert"), seed)?,
             };
             if let Some(path) = &trace {
-                p = Box::new(crate::sim_trace::TracingPolicy::new(p, path)?);
+                p = Box::new(crate::sim_trace::TracingPolicy::new(
+                    p,
+                    path,
+                    trace_frames.as_deref(),
+                )?);
             }
             if max_steps == Some(0) {
                 anyhow::bail!("--max-steps must be at least 1");

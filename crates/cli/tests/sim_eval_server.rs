@@ -112,7 +112,10 @@ fn served_evaluation_matches_in_process_exactly() {
     // 7 goal tasks x 2 episodes, each with at least one query
     let resets = trace_local
         .lines()
-        .filter(|l| l.starts_with("{\"reset\""))
+        .filter(|l| {
+            let line: serde_json::Value = serde_json::from_str(l).unwrap();
+            line.get("reset").is_some()
+        })
         .count();
     let queries = trace_local
         .lines()
