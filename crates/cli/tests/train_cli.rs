@@ -3,7 +3,8 @@
 //! keeps an EMA of its weights, so a resume that continued from the averaged weights
 //! (`policy.safetensors`) instead of the raw ones (`train_weights.safetensors`) would show, and
 //! draws frames by task repeats, so the resumed epochs are those of the weighted pool, and
-//! splits each batch over two data-parallel replicas.
+//! splits each batch over two data-parallel replicas. A resume on a dataset whose stats changed
+//! keeps the scaling the weights were trained with.
 
 mod common;
 
@@ -117,6 +118,10 @@ fn killed_and_resumed_run_matches_the_uninterrupted_one() {
         .and_then(|s| s.trim().parse().ok())
         .expect("resume message");
     println!("killed after {logged_before_kill} logged steps, resumed at step {resumed_at}");
+    assert!(
+        !stdout.contains("resume: keeping"),
+        "the same dataset's stats read as another scaling:\n{stdout}"
+    );
     let after = losses(&killed);
     assert_eq!(after.len(), 40, "every step logged after the resume");
     assert!(
@@ -147,6 +152,64 @@ fn killed_and_resumed_run_matches_the_uninterrupted_one() {
             assert!(path.join(f).is_file(), "{} lacks {f}", path.display());
         }
     }
+
+    // resumed on a dataset whose stats give another scaling: the trained weights keep theirs
+    let shifted = tmp("train-cli-shifted-stats");
+    copy_dir(&dataset, &shifted);
+    shift_action_stats(&shifted.join("meta/stats.json"), 0.5);
+    let trained_scaling = std::fs::read_to_string(straight.join("normalization.json")).unwrap();
+    let mut more = train_cmd(&shifted, &straight, true);
+    more.args(["--set", "optim.steps=42"]);
+    let out = more.output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("resume: keeping") && stdout.contains("normalisation of action"),
+        "no note that the checkpoint's scaling is kept:\n{stdout}"
+    );
+    assert_eq!(
+        std::fs::read_to_string(straight.join("normalization.json")).unwrap(),
+        trained_scaling,
+        "the run's normalization.json changed on resume"
+    );
+    assert_eq!(
+        std::fs::read_to_string(straight.join("checkpoints/step-00000042/normalization.json"))
+            .unwrap(),
+        trained_scaling,
+        "the resumed checkpoint carries another scaling than its weights were trained on"
+    );
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.file_type().unwrap().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), &target).unwrap();
+        }
+    }
+}
+
+/// Adds `by` to the action's location statistics in a LeRobot `meta/stats.json` (any
+/// normalisation mode then maps actions differently).
+fn shift_action_stats(path: &Path, by: f64) {
+    let mut stats: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    for key in ["min", "max", "mean", "q01", "q99"] {
+        if let Some(values) = stats["action"][key].as_array_mut() {
+            for v in values {
+                *v = serde_json::json!(v.as_f64().unwrap() + by);
+            }
+        }
+    }
+    std::fs::write(path, serde_json::to_string(&stats).unwrap()).unwrap();
 }
 
 #[test]

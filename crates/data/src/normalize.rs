@@ -430,6 +430,27 @@ impl Normalizer {
         self.stats.dim()
     }
 
+    /// Whether `other` maps values as this one does: same mode and passthrough dimensions, and
+    /// statistics equal up to a relative 1e-9 (a JSON round trip may move the last digit; the
+    /// row count does not enter the maps).
+    pub fn same_scaling(&self, other: &Normalizer) -> bool {
+        let close = |a: &[f64], b: &[f64]| {
+            a.len() == b.len()
+                && a.iter()
+                    .zip(b)
+                    .all(|(x, y)| (x - y).abs() <= 1e-9 * x.abs().max(y.abs()).max(1.0))
+        };
+        let (a, b) = (&self.stats, &other.stats);
+        self.mode == other.mode
+            && self.keep == other.keep
+            && close(&a.min, &b.min)
+            && close(&a.max, &b.max)
+            && close(&a.mean, &b.mean)
+            && close(&a.std, &b.std)
+            && close(&a.q01, &b.q01)
+            && close(&a.q99, &b.q99)
+    }
+
     /// The indices of the passthrough dimensions.
     pub fn passthrough_dims(&self) -> Vec<usize> {
         (0..self.keep.len()).filter(|&i| self.keep[i]).collect()

@@ -167,6 +167,27 @@ fn passthrough_dims_are_untouched() {
 }
 
 #[test]
+fn same_scaling_ignores_last_digit_noise_and_the_count_only() {
+    let stats = table_stats();
+    let n = Normalizer::new(NormMode::MinMax, stats.clone(), &[1]).unwrap();
+    let mut noisy = stats.clone();
+    noisy.mean[0] *= 1.0 + 1e-15; // what a JSON round trip may do to the last digit
+    noisy.count += 7;
+    let same = Normalizer::new(NormMode::MinMax, noisy, &[1]).unwrap();
+    assert!(n.same_scaling(&same));
+    let mut shifted = stats.clone();
+    shifted.max[2] += 1e-3;
+    let other = [
+        Normalizer::new(NormMode::MinMax, shifted, &[1]).unwrap(),
+        Normalizer::new(NormMode::MeanStd, stats.clone(), &[1]).unwrap(),
+        Normalizer::new(NormMode::MinMax, stats, &[]).unwrap(),
+    ];
+    for o in &other {
+        assert!(!n.same_scaling(o), "{o:?}");
+    }
+}
+
+#[test]
 fn constant_dims_map_to_zero_and_back() {
     let rows = [[5.0f32, 1.0], [5.0, 2.0], [5.0, 3.0]];
     let stats = FeatureStats::compute(rows.iter().map(|r| r.as_slice())).unwrap();

@@ -50,6 +50,46 @@ fn input(message: impl Into<String>) -> TrainError {
     TrainError::Input(message.into())
 }
 
+/// Replaces the dataset-derived normalisers with the ones the checkpoint `dir` was trained with,
+/// saying so when they differ, and returns that file's bytes. A checkpoint without the file
+/// (written before checkpoints carried one) keeps the dataset's (`None`); one without a feature
+/// the run reads is an error naming it.
+fn keep_checkpoint_scaling(
+    dir: &std::path::Path,
+    cfg: &TrainConfig,
+    action: &mut Normalizer,
+    state: Option<&mut Normalizer>,
+) -> Result<Option<Vec<u8>>> {
+    let path = dir.join(NORMALIZATION_FILE);
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let bytes = std::fs::read(&path).map_err(|e| TrainError::io(&path, e))?;
+    let saved = NormalizationStats::load(&path).map_err(|e| input(e.to_string()))?;
+    let features = std::iter::once((&cfg.data.action, action))
+        .chain(cfg.data.state.as_ref().zip(state))
+        .collect::<Vec<_>>();
+    let mut changed = Vec::new();
+    for (key, norm) in features {
+        let kept = saved
+            .normalizer(key)
+            .map_err(|e| input(format!("resuming from {}: {e}", dir.display())))?;
+        if !kept.same_scaling(norm) {
+            changed.push(key.as_str());
+            *norm = kept;
+        }
+    }
+    if !changed.is_empty() {
+        println!(
+            "resume: keeping {}'s normalisation of {}; the dataset's meta/stats.json (or \
+             data.normalization) now gives other values",
+            dir.display(),
+            changed.join(", ")
+        );
+    }
+    Ok(Some(bytes))
+}
+
 pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> Result<RunSummary> {
     let start = Instant::now();
     let out = &cfg.output.dir;
@@ -86,21 +126,35 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         let s = FeatureStats::from_lerobot(&stats, key).map_err(|e| input(e.to_string()))?;
         Normalizer::new(mode, s, pass).map_err(|e| input(e.to_string()))
     };
-    let action_norm = norm(&cfg.data.action, &cfg.data.action_passthrough)?;
-    let state_norm = cfg
+    let mut action_norm = norm(&cfg.data.action, &cfg.data.action_passthrough)?;
+    let mut state_norm = cfg
         .data
         .state
         .as_deref()
         .map(|k| norm(k, &[]))
         .transpose()?;
-    let mut norm_file = NormalizationStats::default();
-    norm_file.insert(cfg.data.action.clone(), &action_norm);
-    if let (Some(k), Some(n)) = (&cfg.data.state, &state_norm) {
-        norm_file.insert(k.clone(), n);
+    let checkpointer = Checkpointer::new(out, cfg.output.keep);
+    let resume_from = if resume { checkpointer.latest()? } else { None };
+    let kept_scaling = match &resume_from {
+        // the weights were trained on the checkpoint's scaling; the dataset's stats may differ
+        // (another or a grown dataset), and rescaling under trained weights would be silent harm
+        Some(dir) => keep_checkpoint_scaling(dir, cfg, &mut action_norm, state_norm.as_mut())?,
+        None => None,
+    };
+    match kept_scaling {
+        // byte for byte: a re-serialised copy may differ in the last digit
+        Some(bytes) => models::checkpoint::write_atomic(&out.join(NORMALIZATION_FILE), &bytes)?,
+        None => {
+            let mut norm_file = NormalizationStats::default();
+            norm_file.insert(cfg.data.action.clone(), &action_norm);
+            if let (Some(k), Some(n)) = (&cfg.data.state, &state_norm) {
+                norm_file.insert(k.clone(), n);
+            }
+            norm_file
+                .save(out.join(NORMALIZATION_FILE))
+                .map_err(|e| input(e.to_string()))?;
+        }
     }
-    norm_file
-        .save(out.join(NORMALIZATION_FILE))
-        .map_err(|e| input(e.to_string()))?;
 
     // cameras (+ the depth camera the teacher reads)
     let mut cameras = cfg.data.cameras.clone();
@@ -337,17 +391,14 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         seed: o.seed,
         max_grad_norm: o.max_grad_norm,
     };
-    let checkpointer = Checkpointer::new(out, cfg.output.keep);
     let mut step = 0u64;
     let mut nan_steps = 0u64;
-    if resume {
-        if let Some(dir) = checkpointer.latest()? {
-            let state = restore(&dir, &policy.vs, &mut opt, ema.as_mut())?;
-            step = state.step;
-            nan_steps = state.extra["nan_steps"].as_u64().unwrap_or(0);
-            opt.step = state.extra["optimizer_step"].as_u64().unwrap_or(step);
-            println!("resumed from {} at step {step}", dir.display());
-        }
+    if let Some(dir) = &resume_from {
+        let state = restore(dir, &policy.vs, &mut opt, ema.as_mut())?;
+        step = state.step;
+        nan_steps = state.extra["nan_steps"].as_u64().unwrap_or(0);
+        opt.step = state.extra["optimizer_step"].as_u64().unwrap_or(step);
+        println!("resumed from {} at step {step}", dir.display());
     }
     // copies of the policy for the other cores, made after a resume so they start from its weights
     let replicas = match o.data_parallel {
