@@ -68,7 +68,8 @@ pub enum SimCommand {
         #[arg(long)]
         max_steps: Option<usize>,
         /// Write one JSON line per episode start and per query (step, state, chunk, and the
-        /// noise-free expert's CoT for the state reached) here.
+        /// noise-free expert's CoT for the state reached) here. Episodes then run one at a
+        /// time whatever --batch says (a trace follows one episode between resets).
         #[arg(long)]
         trace: Option<PathBuf>,
         /// With --trace: also write the camera frames of every query here as PNGs
@@ -158,6 +159,9 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 (None, name) => sim::make_policy(name.as_deref().unwrap_or("expert"), seed)?,
             };
             if let Some(path) = &trace {
+                if batch > 1 {
+                    eprintln!("--trace runs episodes one at a time; --batch {batch} is not used");
+                }
                 p = Box::new(crate::sim_trace::TracingPolicy::new(
                     p,
                     path,
