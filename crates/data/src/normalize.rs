@@ -431,8 +431,8 @@ impl Normalizer {
     }
 
     /// Whether `other` maps values as this one does: same mode and passthrough dimensions, and
-    /// statistics equal up to a relative 1e-9 (a JSON round trip may move the last digit; the
-    /// row count does not enter the maps).
+    /// statistics equal to within 1e-9 (relative above 1, absolute below: a JSON round trip may
+    /// move the last digit); the row count does not enter the maps.
     pub fn same_scaling(&self, other: &Normalizer) -> bool {
         let close = |a: &[f64], b: &[f64]| {
             a.len() == b.len()
