@@ -25,8 +25,9 @@ pub struct TrainBenchArgs {
     warmup: u64,
     #[arg(long, default_value_t = 8)]
     batch_size: usize,
-    /// Runs per mode (off, on, then on, off, ...).
-    #[arg(long, default_value_t = 1)]
+    /// Runs per mode (off, on, then on, off, ...). Two by default, so each setting goes first
+    /// once: with one round the second run often times slower whichever setting it is.
+    #[arg(long, default_value_t = 2)]
     rounds: usize,
     /// CPU threads for libtorch. One by default: on a shared machine, a libtorch thread that
     /// gets descheduled stalls the others at every barrier and the step times scatter by 10x.
