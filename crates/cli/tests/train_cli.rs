@@ -153,23 +153,38 @@ fn killed_and_resumed_run_matches_the_uninterrupted_one() {
         }
     }
 
-    // resumed on a dataset whose stats give another scaling: the trained weights keep theirs
+    // resumed on a dataset whose stats give another scaling (the same frames): the trained
+    // weights keep theirs, so the two more steps equal those resumed on the dataset itself
     let shifted = tmp("train-cli-shifted-stats");
     copy_dir(&dataset, &shifted);
     shift_action_stats(&shifted.join("meta/stats.json"), 0.5);
     let trained_scaling = std::fs::read_to_string(straight.join("normalization.json")).unwrap();
-    let mut more = train_cmd(&shifted, &straight, true);
-    more.args(["--set", "optim.steps=42"]);
-    let out = more.output().unwrap();
+    let same = tmp("train-cli-straight-copy");
+    copy_dir(&straight, &same);
+    let mut stdouts = Vec::new();
+    for (data, out_dir) in [(&shifted, &straight), (&dataset, &same)] {
+        let mut more = train_cmd(data, out_dir, true);
+        more.args(["--set", "optim.steps=42"]);
+        let out = more.output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        stdouts.push(String::from_utf8_lossy(&out.stdout).into_owned());
+    }
     assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+        stdouts[0].contains("resume: keeping") && stdouts[0].contains("normalisation of action"),
+        "no note that the checkpoint's scaling is kept:\n{}",
+        stdouts[0]
     );
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        stdout.contains("resume: keeping") && stdout.contains("normalisation of action"),
-        "no note that the checkpoint's scaling is kept:\n{stdout}"
+    // `same` began as a copy of `straight`: every logged loss, the two new steps included
+    let kept = losses(&straight);
+    assert_eq!(kept.len(), 42);
+    assert_eq!(
+        kept,
+        losses(&same),
+        "the resume on new stats trained on another scaling"
     );
     assert_eq!(
         std::fs::read_to_string(straight.join("normalization.json")).unwrap(),
