@@ -54,6 +54,14 @@ pub struct DemoArgs {
     /// Recording: per-step drift probability (`sim record --drift`; its default when omitted).
     #[arg(long)]
     pub drift: Option<f32>,
+    /// Recording: frames of each prefix stay (`sim record --prefix-stays`): after every `long`
+    /// episode whose instruction begins with its first sub-task's own instruction (a `goal`
+    /// instruction, word for word, in four of the six), the same state instructed with that
+    /// clause alone and the expert staying. At 16 `long` gained in two of three seeds and not
+    /// in the third, and the average fell by 4.2 points on the mean, so the default is none
+    /// (docs/demo-experiments.md, session 24).
+    #[arg(long, default_value_t = 0)]
+    pub prefix_stays: usize,
     /// Seed of training (initialisation, batches, noise) and of the evaluation episodes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -201,6 +209,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         noise: args.noise.unwrap_or(defaults.noise),
         yaw_noise: args.yaw_noise.unwrap_or(defaults.yaw_noise),
         drift: args.drift.unwrap_or(defaults.drift),
+        prefix_stays: args.prefix_stays,
         ..defaults
     };
     if dataset_matches(&demos, &record) {

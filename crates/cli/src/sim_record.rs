@@ -55,6 +55,19 @@ pub struct RecordArgs {
     /// set after the demonstrations' 0..E).
     #[arg(long, default_value_t = 0)]
     pub first_init: usize,
+    /// Suites (a comma list, or all) whose episodes start with the objects placed anywhere on
+    /// the table instead of near the task's fixed layout, so a policy has to find them in the
+    /// image rather than know them from the instruction. Evaluation always uses the fixed
+    /// layouts. Default: none.
+    #[arg(long, default_value = "")]
+    pub random_layouts: String,
+    /// After every episode whose instruction begins with its first sub-task's own
+    /// instruction ("put the bowl on the plate, then ..."), also record this many frames from
+    /// the state where that sub-task was done, instructed with it alone, the expert moving up
+    /// and staying: the same images with "stay" instead of "go on", so a policy has to read
+    /// the rest of the instruction. 0 = none.
+    #[arg(long, default_value_t = 0)]
+    pub prefix_stays: usize,
     /// Store RGB cameras as AV1 video instead of PNG.
     #[arg(long)]
     pub video: bool,
@@ -83,6 +96,8 @@ impl RecordArgs {
             drift: DEFAULT_DRIFT,
             seed: 0,
             first_init: 0,
+            random_layouts: String::new(),
+            prefix_stays: 0,
             video: false,
             threads: None,
         }
@@ -109,6 +124,8 @@ impl RecordArgs {
             "drift": short(self.drift),
             "seed": self.seed,
             "first_init": self.first_init,
+            "random_layouts": self.random_layouts,
+            "prefix_stays": self.prefix_stays,
             "video": self.video,
         })
     }
@@ -130,6 +147,10 @@ pub const WRIST_DEPTH: &str = "observation.images.wrist_depth";
 /// Records expert episodes of `args.suite` (a name, a comma list or `all`) into a dataset.
 pub fn run(args: &RecordArgs) -> Result<()> {
     let suites = Suite::parse_list(&args.suite)?;
+    let random_layouts = match args.random_layouts.trim() {
+        "" => Vec::new(),
+        list => Suite::parse_list(list).context("--random-layouts")?,
+    };
     let res = args.resolution as i64;
     let camera = |dtype: &str, info: Option<serde_json::Value>| Feature {
         dtype: dtype.into(),
@@ -183,6 +204,8 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         drift: args.drift,
         seed: args.seed,
         max_steps: None,
+        prefix_stay_frames: args.prefix_stays,
+        random_layout: false,
     };
     let total: usize = suites
         .iter()
@@ -194,7 +217,7 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         )
         .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let (mut frames_total, mut failed) = (0, 0);
+    let (mut frames_total, mut failed, mut stays) = (0, 0, 0);
     let episodes: Vec<(Suite, usize, usize)> = suites
         .iter()
         .flat_map(|&suite| {
@@ -215,18 +238,26 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         let (tx, rx) = std::sync::mpsc::sync_channel(2 * threads);
         for k in 0..threads {
             let (tx, record, episodes) = (tx.clone(), &record, &episodes);
+            let random_layouts = &random_layouts;
             scope.spawn(move || {
                 for (i, &(suite, task, init)) in
                     episodes.iter().enumerate().skip(k).step_by(threads)
                 {
-                    let ep = record_episode(suite, task, init, record)
+                    let record = RecordOptions {
+                        random_layout: random_layouts.contains(&suite),
+                        ..*record
+                    };
+                    let ep = record_episode(suite, task, init, &record)
                         .with_context(|| {
                             format!("recording {} task {task} init {init}", suite.name())
                         })
                         .and_then(|ep| {
-                            let frames =
-                                ep.frames.iter().map(to_frame).collect::<Result<Vec<_>>>()?;
-                            Ok((ep, frames))
+                            let frames = to_frames(&ep)?;
+                            let stay = match &ep.prefix_stay {
+                                Some(stay) => Some((stay.instruction.clone(), to_frames(stay)?)),
+                                None => None,
+                            };
+                            Ok((ep, frames, stay))
                         });
                     let stop = ep.is_err();
                     // a closed channel means the writer stopped on an error
@@ -242,13 +273,18 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         for (i, suite, ep) in rx {
             early.insert(i, (suite, ep));
             while let Some((suite, ep)) = early.remove(&next) {
-                let (ep, frames) = ep?;
+                let (ep, frames, stay) = ep?;
                 bar.set_message(suite.name());
                 if !ep.success {
                     failed += 1;
                 }
                 frames_total += ep.frames.len();
                 writer.add_episode(&ep.instruction, frames)?;
+                if let Some((instruction, frames)) = stay {
+                    frames_total += frames.len();
+                    stays += 1;
+                    writer.add_episode(&instruction, frames)?;
+                }
                 bar.inc(1);
                 next += 1;
             }
@@ -266,12 +302,21 @@ pub fn run(args: &RecordArgs) -> Result<()> {
     )
     .with_context(|| format!("writing {}", info_path.display()))?;
     println!(
-        "{}: {} episodes, {frames_total} frames, {} tasks ({failed} expert episodes did not succeed)",
+        "{}: {} episodes, {frames_total} frames, {} tasks ({failed} expert episodes did not succeed{})",
         args.out.display(),
         info.total_episodes,
-        info.total_tasks
+        info.total_tasks,
+        if args.prefix_stays > 0 {
+            format!("; {stays} of the episodes are prefix stays")
+        } else {
+            String::new()
+        }
     );
     Ok(())
+}
+
+fn to_frames(ep: &sim::Episode) -> Result<Vec<FrameData>> {
+    ep.frames.iter().map(to_frame).collect()
 }
 
 fn to_frame(f: &sim::episode::Frame) -> Result<FrameData> {
@@ -332,6 +377,10 @@ mod tests {
             RecordArgs::new(&dir, "object", 20, 64),
             RecordArgs {
                 seed: 1,
+                ..RecordArgs::new(&dir, "all", 20, 64)
+            },
+            RecordArgs {
+                random_layouts: "goal".into(),
                 ..RecordArgs::new(&dir, "all", 20, 64)
             },
         ] {

@@ -157,6 +157,21 @@ fn recording_threads_do_not_change_a_byte() {
     let _ = std::fs::remove_dir_all(&base);
 }
 
+/// The expert's CoT on frame 0 of episode 0 of the dataset in `dir`.
+fn first_frame_cot(dir: &str) -> String {
+    let info = last_json(&dualcot(&[
+        "data",
+        "inspect",
+        dir,
+        "--episode",
+        "0",
+        "--frame",
+        "0",
+        "--json",
+    ]));
+    info["frame"]["cot"].as_str().unwrap().to_owned()
+}
+
 #[test]
 fn first_init_records_from_later_initial_states_and_names_one_out_of_range() {
     let base = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sim-record-first-init");
@@ -165,17 +180,7 @@ fn first_init_records_from_later_initial_states_and_names_one_out_of_range() {
         let _ = std::fs::remove_dir_all(&out);
         let dir = out.to_str().unwrap();
         record_one_per_task("spatial", &["--first-init", first], dir);
-        let info = last_json(&dualcot(&[
-            "data",
-            "inspect",
-            dir,
-            "--episode",
-            "0",
-            "--frame",
-            "0",
-            "--json",
-        ]));
-        info["frame"]["cot"].as_str().unwrap().to_owned()
+        first_frame_cot(dir)
     };
     // the CoT states the objects' positions, which jitter between initial states
     assert_ne!(first_cot("0"), first_cot("49"));
@@ -194,4 +199,82 @@ fn first_init_records_from_later_initial_states_and_names_one_out_of_range() {
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && stderr.contains("50"), "{stderr}");
+}
+
+#[test]
+fn random_layouts_move_only_the_named_suites_objects() {
+    let base = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sim-record-random-layouts");
+    let record = |name: &str, suite: &str, extra: &[&str]| {
+        let out = base.join(name);
+        let _ = std::fs::remove_dir_all(&out);
+        let dir = out.to_str().unwrap().to_owned();
+        record_one_per_task(suite, extra, &dir);
+        dir
+    };
+    let fixed = record("fixed", "goal", &[]);
+    let random = record("random", "goal", &["--random-layouts", "goal"]);
+    // the CoT states the objects' positions
+    assert_ne!(first_frame_cot(&fixed), first_frame_cot(&random));
+    let info: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(PathBuf::from(&random).join("meta/recording.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(info["random_layouts"], "goal");
+    // naming another suite leaves this one's episodes as they were
+    let other = record("other", "goal", &["--random-layouts", "long"]);
+    assert_eq!(first_frame_cot(&fixed), first_frame_cot(&other));
+    let out = Command::new(env!("CARGO_BIN_EXE_dualcot"))
+        .args([
+            "sim",
+            "record",
+            "--suite",
+            "goal",
+            "--random-layouts",
+            "kitchen",
+        ])
+        .arg("--out")
+        .arg(base.join("bad"))
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("--random-layouts") && stderr.contains("kitchen"),
+        "{stderr}"
+    );
+    let _ = std::fs::remove_dir_all(&base);
+}
+
+#[test]
+fn prefix_stays_add_an_episode_after_each_prefixed_long_episode() {
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("sim-record-prefix-stays");
+    let _ = std::fs::remove_dir_all(&out);
+    let dir = out.to_str().unwrap();
+    record_one_per_task("long", &["--prefix-stays", "4"], dir);
+    let info = last_json(&dualcot(&["data", "inspect", dir, "--json"]));
+    // six long episodes, five of them followed by a stay under their first clause
+    assert_eq!(info["total_episodes"], 11, "{info}");
+    let tasks: Vec<&str> = info["tasks"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|t| t.as_str().unwrap())
+        .collect();
+    assert_eq!(tasks.len(), 11, "{tasks:?}");
+    assert!(tasks.contains(&"put the bowl on the plate"), "{tasks:?}");
+    let stay = last_json(&dualcot(&[
+        "data",
+        "inspect",
+        dir,
+        "--episode",
+        "1",
+        "--frame",
+        "3",
+        "--json",
+    ]));
+    let cot = stay["frame"]["cot"].as_str().unwrap();
+    assert!(cot.contains("all 1 sub-task(s) done"), "{cot}");
+    let recording: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("meta/recording.json")).unwrap()).unwrap();
+    assert_eq!(recording["prefix_stays"], 4);
+    let _ = std::fs::remove_dir_all(&out);
 }

@@ -4,8 +4,8 @@
 use crate::expert::Expert;
 use crate::render::{DepthImage, Renderer, RgbImage};
 use crate::rng::Rng;
-use crate::task::Suite;
-use crate::world::Action;
+use crate::task::{Suite, Task};
+use crate::world::{Action, World};
 use crate::SimError;
 use serde::{Deserialize, Serialize};
 
@@ -34,6 +34,10 @@ pub struct Episode {
     pub frames: Vec<Frame>,
     /// The task's success predicate held after the last frame's action.
     pub success: bool,
+    /// With [`RecordOptions::prefix_stay_frames`]: frames from the state where this episode's
+    /// first sub-task was done, instructed with that sub-task alone
+    /// ([`Task::first_subtask_alone`]), so the expert moves up and stays there.
+    pub prefix_stay: Option<Box<Episode>>,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -63,6 +67,15 @@ pub struct RecordOptions {
     pub seed: u64,
     /// Defaults to the suite's step budget.
     pub max_steps: Option<usize>,
+    /// For tasks whose instruction begins with their first sub-task's own instruction
+    /// ("put the bowl on the plate, then ..."): this many frames of [`Episode::prefix_stay`]
+    /// (0 = none). They show the same images as the episode's frames after that sub-task,
+    /// with the shorter instruction and "stay" instead of "go on", so a policy has to read
+    /// the rest of the instruction to go on.
+    pub prefix_stay_frames: usize,
+    /// Start from [`crate::task::Task::random_layout_state`] (objects anywhere on the table)
+    /// instead of the task's seeded initial state near its fixed layout.
+    pub random_layout: bool,
 }
 
 impl Default for RecordOptions {
@@ -75,6 +88,8 @@ impl Default for RecordOptions {
             drift: 0.0,
             seed: 0,
             max_steps: None,
+            prefix_stay_frames: 0,
+            random_layout: false,
         }
     }
 }
@@ -88,7 +103,8 @@ pub const DRIFT_PUSH: f32 = 0.6;
 
 /// Roll the expert out from initial state `init_index` of a task and record every frame.
 /// The episode ends at success (the frame whose action achieved it is the last) or at the
-/// step budget.
+/// step budget. With [`RecordOptions::prefix_stay_frames`] it also carries the prefix-stay
+/// episode of [`Episode::prefix_stay`].
 pub fn record_episode(
     suite: Suite,
     task_index: usize,
@@ -96,16 +112,70 @@ pub fn record_episode(
     opts: &RecordOptions,
 ) -> Result<Episode, SimError> {
     let task = suite.task(task_index)?;
-    let mut world = task.initial_state(init_index)?;
+    let world = if opts.random_layout {
+        task.random_layout_state(init_index, opts.seed)?
+    } else {
+        task.initial_state(init_index)?
+    };
     let max_steps = opts.max_steps.unwrap_or(suite.max_steps());
     let seed = opts.seed ^ ((suite as u64) << 40) ^ ((task_index as u64) << 20) ^ init_index as u64;
+    let prefix_task = (opts.prefix_stay_frames > 0)
+        .then(|| task.first_subtask_alone())
+        .flatten();
+    // the world once the first sub-task is done and let go of, for the prefix-stay episode
+    let mut first_done: Option<World> = None;
+    let (frames, world) = roll_out(&task, world, opts, seed, max_steps, |w, _| {
+        let first_let_go = w.held.is_none() && task.goals[0].satisfied(w);
+        if prefix_task.is_some() && first_done.is_none() && first_let_go {
+            first_done = Some(w.clone());
+        }
+        task.success(w)
+    })?;
+    let prefix_stay = match (prefix_task, first_done) {
+        (Some(prefix), Some(done)) => {
+            let n = opts.prefix_stay_frames;
+            let seed = seed ^ 0x9F1E_0000_0000_0000;
+            let (frames, _) = roll_out(&prefix, done, opts, seed, n, |_, k| k >= n)?;
+            Some(Box::new(Episode {
+                suite,
+                task_index,
+                instruction: prefix.instruction.clone(),
+                init_index,
+                frames,
+                success: true,
+                prefix_stay: None,
+            }))
+        }
+        _ => None,
+    };
+    Ok(Episode {
+        suite,
+        task_index,
+        instruction: task.instruction.clone(),
+        init_index,
+        frames,
+        success: task.success(&world),
+        prefix_stay,
+    })
+}
+
+/// Roll the expert of `task` out from `world`, executing its actions under `opts`'
+/// perturbations (seeded by `seed`) and recording every frame, until `stop(world, frames so
+/// far)` holds or `max_steps` frames; returns the frames and the last world.
+fn roll_out(
+    task: &Task,
+    mut world: World,
+    opts: &RecordOptions,
+    seed: u64,
+    max_steps: usize,
+    mut stop: impl FnMut(&World, usize) -> bool,
+) -> Result<(Vec<Frame>, World), SimError> {
     let mut expert = Expert::new(task.clone(), 0.0, seed);
     let mut rng = Rng::new(seed ^ 0xDA27_0000_0000_0001);
     let mut glitch_left = 0;
     let (mut drift_left, mut drift_dir) = (0, [0.0f32; 2]);
     let mut frames = Vec::new();
-    let mut success = task.success(&world);
-    while !success && frames.len() < max_steps {
+    while !stop(&world, frames.len()) && frames.len() < max_steps {
         let views = opts.renderer.render_views(&world);
         let state = world.proprio();
         let (action, cot) = expert.act(&world);
@@ -149,14 +219,6 @@ pub fn record_episode(
             action,
             cot,
         });
-        success = task.success(&world);
     }
-    Ok(Episode {
-        suite,
-        task_index,
-        instruction: task.instruction.clone(),
-        init_index,
-        frames,
-        success,
-    })
+    Ok((frames, world))
 }

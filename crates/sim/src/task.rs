@@ -145,6 +145,27 @@ impl Task {
         self.goals.iter().all(|g| g.satisfied(w))
     }
 
+    /// The task with only its first sub-task, instructed with the instruction's first clause,
+    /// when that clause is an instruction of its own: the text before ", then " or " and put "
+    /// ("put the bowl on the plate" of "put the bowl on the plate, then put the yellow block
+    /// in the bowl"). None for one-goal tasks and for lists ("put A, B and C in the box").
+    pub fn first_subtask_alone(&self) -> Option<Task> {
+        if self.goals.len() < 2 {
+            return None;
+        }
+        let clause = [", then ", " and put "]
+            .iter()
+            .filter_map(|sep| self.instruction.find(sep))
+            .min()
+            .map(|end| &self.instruction[..end])?;
+        Some(Task {
+            instruction: clause.to_string(),
+            subtasks: self.subtasks[..1].to_vec(),
+            goals: self.goals[..1].to_vec(),
+            ..self.clone()
+        })
+    }
+
     /// Index of the first sub-task not yet satisfied (None when all are).
     pub fn current_subtask(&self, w: &World) -> Option<usize> {
         self.goals.iter().position(|g| !g.satisfied(w))
@@ -170,19 +191,49 @@ impl Task {
             if !separated(&objs, OBJECT_GAP) || !self.layout_ok(&objs, LAYOUT_MARGIN) {
                 continue;
             }
-            let g = [
-                rng.range(-0.06, 0.06),
-                rng.range(-0.02, 0.08),
-                rng.range(0.2, 0.26),
-            ];
-            let yaw = rng.range(-0.2, 0.2);
-            return Ok(World::new(objs, g, yaw));
+            return Ok(Self::with_gripper(objs, &mut rng));
         }
         Err(SimError::Sampling {
             suite: self.suite.name().to_string(),
             task: self.index,
             init,
         })
+    }
+
+    /// Like [`Self::initial_state`] but with the objects placed anywhere on the table (the
+    /// task's spatial relation kept) instead of near the fixed base layout: a training-data
+    /// randomisation, so that a policy cannot tell where an object is from the instruction
+    /// alone. Seeded by `init` and `seed`; evaluation never uses it.
+    pub fn random_layout_state(&self, init: usize, seed: u64) -> Result<World, SimError> {
+        let mut rng = Rng::from_parts(&[
+            self.suite as u64,
+            self.index as u64,
+            init as u64,
+            seed,
+            0x1A7,
+        ]);
+        for _ in 0..20_000 {
+            let mut objs = self.objects.clone();
+            if place_all(&mut objs, &mut rng, OBJECT_GAP) && self.layout_ok(&objs, LAYOUT_MARGIN) {
+                return Ok(Self::with_gripper(objs, &mut rng));
+            }
+        }
+        Err(SimError::Sampling {
+            suite: self.suite.name().to_string(),
+            task: self.index,
+            init,
+        })
+    }
+
+    /// The world with `objs` and the gripper drawn near its home pose, turned up to 0.2 rad.
+    fn with_gripper(objs: Vec<Object>, rng: &mut Rng) -> World {
+        let g = [
+            rng.range(-0.06, 0.06),
+            rng.range(-0.02, 0.08),
+            rng.range(0.2, 0.26),
+        ];
+        let yaw = rng.range(-0.2, 0.2);
+        World::new(objs, g, yaw)
     }
 
     /// The task's fixed object layout that initial states jitter. The goal suite shares one

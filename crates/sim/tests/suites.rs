@@ -8,7 +8,11 @@ use sim::{
 
 /// Roll the clean expert out and return the final world.
 fn solve(task: &sim::Task, init: usize) -> sim::World {
-    let mut w = task.initial_state(init).unwrap();
+    solve_from(task, task.initial_state(init).unwrap())
+}
+
+/// Roll the clean expert out from `w` and return the final world.
+fn solve_from(task: &sim::Task, mut w: sim::World) -> sim::World {
     let mut e = Expert::new(task.clone(), 0.0, 0);
     for _ in 0..task.suite.max_steps() {
         if task.success(&w) {
@@ -49,28 +53,70 @@ fn suites_have_tasks_instructions_and_initial_states() {
     assert!(Suite::Long.tasks().iter().any(|t| t.goals.len() == 3));
 }
 
+/// Whether a spatial task's reference ("the block left of the plate") picks out its target
+/// (object 0) and not its distractor (object 1) in `w`; true for tasks without one.
+fn reference_holds(t: &sim::Task, w: &sim::World) -> bool {
+    let (tg, ds) = (w.objects[0].pos, w.objects[1].pos);
+    match t.layout {
+        Layout::LeftOf(r) => tg[0] < w.objects[r].pos[0] && ds[0] > w.objects[r].pos[0],
+        Layout::RightOf(r) => tg[0] > w.objects[r].pos[0] && ds[0] < w.objects[r].pos[0],
+        Layout::InFrontOf(r) => tg[1] < w.objects[r].pos[1] && ds[1] > w.objects[r].pos[1],
+        Layout::Behind(r) => tg[1] > w.objects[r].pos[1] && ds[1] < w.objects[r].pos[1],
+        Layout::NearestTo(r) => {
+            let d = |p: [f32; 3]| (p[0] - w.objects[r].pos[0]).hypot(p[1] - w.objects[r].pos[1]);
+            d(tg) < d(ds)
+        }
+        Layout::Free => true,
+    }
+}
+
 #[test]
 fn spatial_references_are_unambiguous() {
     for t in Suite::Spatial.tasks() {
+        assert_ne!(t.layout, Layout::Free, "spatial tasks constrain the layout");
         for i in 0..INIT_STATES {
             let w = t.initial_state(i).unwrap();
-            let (tg, ds) = (w.objects[0].pos, w.objects[1].pos);
-            let ok = match t.layout {
-                Layout::LeftOf(r) => tg[0] < w.objects[r].pos[0] && ds[0] > w.objects[r].pos[0],
-                Layout::RightOf(r) => tg[0] > w.objects[r].pos[0] && ds[0] < w.objects[r].pos[0],
-                Layout::InFrontOf(r) => tg[1] < w.objects[r].pos[1] && ds[1] > w.objects[r].pos[1],
-                Layout::Behind(r) => tg[1] > w.objects[r].pos[1] && ds[1] < w.objects[r].pos[1],
-                Layout::NearestTo(r) => {
-                    let d = |p: [f32; 3]| {
-                        (p[0] - w.objects[r].pos[0]).hypot(p[1] - w.objects[r].pos[1])
-                    };
-                    d(tg) < d(ds)
-                }
-                Layout::Free => panic!("spatial tasks constrain the layout"),
-            };
-            assert!(ok, "task {} init {i}", t.index);
+            assert!(reference_holds(&t, &w), "task {} init {i}", t.index);
         }
     }
+}
+
+#[test]
+fn random_layouts_spread_the_objects_and_the_expert_still_solves_them() {
+    let mut shifts = Vec::new();
+    for s in Suite::ALL {
+        for t in s.tasks() {
+            let base = t.base_layout().unwrap();
+            for i in 0..8 {
+                let w = t.random_layout_state(i, 0).unwrap();
+                let tag = format!("{s} task {} init {i}", t.index);
+                assert!(!t.success(&w) && w.held.is_none(), "{tag} starts solved");
+                assert!(reference_holds(&t, &w), "{tag}: the reference is ambiguous");
+                for (a, o) in w.objects.iter().enumerate() {
+                    assert!(o.pos[0].abs() <= 0.28 && (-0.12..=0.26).contains(&o.pos[1]));
+                    for b in &w.objects[..a] {
+                        assert!(!sim::World::footprints_overlap(o, b, 0.0), "{tag}: overlap");
+                    }
+                }
+                shifts.extend(
+                    w.objects
+                        .iter()
+                        .zip(&base)
+                        .map(|(o, b)| (o.pos[0] - b.pos[0]).hypot(o.pos[1] - b.pos[1])),
+                );
+                let again = t.random_layout_state(i, 0).unwrap();
+                assert_eq!(again.objects, w.objects, "{tag}: seeded");
+                let other = t.random_layout_state(i, 1).unwrap();
+                assert_ne!(other.objects, w.objects, "{tag}: the seed moves it");
+                assert!(t.success(&solve_from(&t, w)), "{tag}: the expert fails");
+            }
+        }
+    }
+    // The fixed layouts' jitter moves an object at most 2.1 cm; random layouts move most of
+    // them across the table.
+    shifts.sort_by(f32::total_cmp);
+    let median = shifts[shifts.len() / 2];
+    assert!(median > 0.1, "median shift {median} m");
 }
 
 #[test]
@@ -452,4 +498,91 @@ fn drifts_take_the_gripper_centimetres_off_and_the_labels_bring_it_back() {
         drifted >= 3,
         "{drifted} of 6 episodes went 3 cm off the labels"
     );
+}
+
+#[test]
+fn first_subtask_alone_is_the_instructions_first_clause() {
+    let clauses: Vec<Option<String>> = Suite::Long
+        .tasks()
+        .iter()
+        .map(|t| t.first_subtask_alone().map(|p| p.instruction))
+        .collect();
+    let want = [
+        Some("put the red block in the bowl"),
+        Some("stack the blue block on the red block"),
+        None, // "put the red block, the green block and the blue block in the box"
+        Some("put the bowl on the plate"),
+        Some("put the red block on the plate"),
+        Some("put the blue block in the bowl"),
+    ];
+    assert_eq!(clauses, want.map(|c| c.map(String::from)));
+    // four of them are goal-suite instructions word for word
+    let goal: Vec<String> = Suite::Goal
+        .tasks()
+        .into_iter()
+        .map(|t| t.instruction)
+        .collect();
+    let shared = clauses
+        .iter()
+        .flatten()
+        .filter(|c| goal.contains(c))
+        .count();
+    assert_eq!(shared, 4);
+    for s in [Suite::Spatial, Suite::Object, Suite::Goal] {
+        assert!(s.tasks().iter().all(|t| t.first_subtask_alone().is_none()));
+    }
+    let t = Suite::Long.task(3).unwrap();
+    let p = t.first_subtask_alone().unwrap();
+    assert_eq!(p.goals, t.goals[..1].to_vec());
+    assert_eq!(p.subtasks, t.subtasks[..1].to_vec());
+    assert_eq!(p.objects, t.objects);
+}
+
+#[test]
+fn prefix_stays_show_the_same_frames_with_the_first_clause_and_stay() {
+    let plain = RecordOptions {
+        noise: 0.05,
+        seed: 4,
+        ..RecordOptions::default()
+    };
+    let with = RecordOptions {
+        prefix_stay_frames: 6,
+        ..plain
+    };
+    let a = record_episode(Suite::Long, 1, 2, &plain).unwrap();
+    let mut b = record_episode(Suite::Long, 1, 2, &with).unwrap();
+    assert!(a.prefix_stay.is_none());
+    let stay = *b.prefix_stay.take().expect("a prefix stay");
+    // the episode itself is recorded exactly as without the option
+    assert_eq!(a, b);
+    assert_eq!(stay.instruction, "stack the blue block on the red block");
+    assert_eq!(stay.frames.len(), 6);
+    // it starts where the episode was once the first sub-task was done and let go of
+    let at = a
+        .frames
+        .iter()
+        .position(|f| f.cot.contains("sub-task 2/2"))
+        .expect("the episode gets to its second sub-task");
+    let first = &stay.frames[0];
+    assert_eq!(first.state, a.frames[at].state);
+    assert!(first.agent_rgb == a.frames[at].agent_rgb && first.wrist_rgb == a.frames[at].wrist_rgb);
+    // ...and stays: done, moving up, where the episode goes on to the green block
+    for f in &stay.frames {
+        assert!(f.cot.contains("all 1 sub-task(s) done"), "{}", f.cot);
+        assert!(f.action[2] > 0.0 && f.action[6] < 0.0, "{:?}", f.action);
+    }
+    assert!(
+        a.frames[at].cot.contains("green block"),
+        "{}",
+        a.frames[at].cot
+    );
+    // no stay for a list of sub-tasks or a one-goal task
+    assert!(record_episode(Suite::Long, 2, 0, &with)
+        .unwrap()
+        .prefix_stay
+        .is_none());
+    assert!(record_episode(Suite::Goal, 5, 0, &with)
+        .unwrap()
+        .prefix_stay
+        .is_none());
 }
