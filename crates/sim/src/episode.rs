@@ -135,14 +135,15 @@ pub fn record_episode(
         (Some(prefix), Some(done)) => {
             let n = opts.prefix_stay_frames;
             let seed = seed ^ 0x9F1E_0000_0000_0000;
-            let (frames, _) = roll_out(&prefix, done, opts, seed, n, |_, k| k >= n)?;
+            let (frames, last) = roll_out(&prefix, done, opts, seed, n, |_, k| k >= n)?;
             Some(Box::new(Episode {
                 suite,
                 task_index,
                 instruction: prefix.instruction.clone(),
                 init_index,
                 frames,
-                success: true,
+                // a gripper glitch may pick the block up again; the expert then puts it back
+                success: prefix.success(&last),
                 prefix_stay: None,
             }))
         }

@@ -557,6 +557,7 @@ fn prefix_stays_show_the_same_frames_with_the_first_clause_and_stay() {
     assert_eq!(a, b);
     assert_eq!(stay.instruction, "stack the blue block on the red block");
     assert_eq!(stay.frames.len(), 6);
+    assert!(stay.success);
     // it starts where the episode was once the first sub-task was done and let go of
     let at = a
         .frames
