@@ -122,11 +122,11 @@ pub fn record_episode(
     let prefix_task = (opts.prefix_stay_frames > 0)
         .then(|| task.first_subtask_alone())
         .flatten();
-    // the world once the first sub-task is done and let go of, for the prefix-stay episode
+    // the world once the first sub-task is done (a goal holds only once the object is let
+    // go of), for the prefix-stay episode
     let mut first_done: Option<World> = None;
     let (frames, world) = roll_out(&task, world, opts, seed, max_steps, |w, _| {
-        let first_let_go = w.held.is_none() && task.goals[0].satisfied(w);
-        if prefix_task.is_some() && first_done.is_none() && first_let_go {
+        if prefix_task.is_some() && first_done.is_none() && task.goals[0].satisfied(w) {
             first_done = Some(w.clone());
         }
         task.success(w)
