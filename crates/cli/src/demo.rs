@@ -22,11 +22,16 @@ pub struct DemoArgs {
     /// Camera image side in pixels (recording, training and evaluation).
     #[arg(long, default_value_t = 64)]
     pub resolution: u32,
-    /// Training steps per variant (the whole default run took 14.7–21.4 min on 2-core machines
-    /// whose speed varies by 1.5x; 2,400 steps scored within seed noise of 2,200,
-    /// docs/demo-experiments.md).
-    #[arg(long, default_value_t = 2200)]
+    /// Training steps per variant: the most the default run takes within `--minutes`, exactly
+    /// this many with `--minutes 0` or `--ablation`.
+    #[arg(long, default_value_t = 4400)]
     pub steps: u64,
+    /// Wall-clock budget of the whole run in minutes: training takes as many steps as fit in
+    /// what is left after recording, less a reserve for the evaluation (`optim.minutes`; 2-core
+    /// machines here differ in speed by 1.5x). 0 = no budget. Not used by `--ablation`, whose
+    /// variants train the same number of steps.
+    #[arg(long, default_value_t = 20.0)]
+    pub minutes: f64,
     /// Evaluation episodes per task.
     #[arg(long, default_value_t = 5)]
     pub eval_episodes: usize,
@@ -85,6 +90,10 @@ pub struct DemoArgs {
 /// Evaluation episodes run in lockstep, one batched forward pass per query: a whole suite at
 /// the default 5 episodes per task (30–35 episodes).
 const EVAL_BATCH: usize = 64;
+
+/// Minutes the budget keeps for what follows training: evaluating the policy, the expert and a
+/// random policy took 1.6 min on the slowest machine timed (docs/demo-experiments.md).
+const EVAL_RESERVE_MINUTES: f64 = 2.0;
 
 /// Table 4's rows: the CoT variants, in the paper's order.
 const ABLATION: [CotMode; 4] = [
@@ -248,8 +257,49 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         max_steps: args.eval_max_steps,
         ..sim::EvalConfig::default()
     };
-    let train_overrides = |mode: CotMode| {
+    let budgeted = !args.ablation && args.minutes > 0.0;
+    if !(args.minutes.is_finite() && args.minutes >= 0.0) {
+        anyhow::bail!(
+            "--minutes must be a number of minutes >= 0, got {}",
+            args.minutes
+        );
+    }
+    // minutes left for training (`optim.minutes`) when it starts
+    let training_minutes = || -> Result<Option<f64>> {
+        if !budgeted {
+            return Ok(None);
+        }
+        let left = args.minutes - start.elapsed().as_secs_f64() / 60.0 - EVAL_RESERVE_MINUTES;
+        if left < 1.0 {
+            anyhow::bail!(
+                "the {}-minute budget (--minutes) leaves {left:.1} min for training after recording \
+                 and the {EVAL_RESERVE_MINUTES}-minute evaluation reserve; give more minutes, or \
+                 --minutes 0 to train exactly --steps",
+                args.minutes
+            );
+        }
+        Ok(Some(left))
+    };
+    // clears a variant's old checkpoints and gives its training's config overrides
+    let fresh_training = |mode: CotMode, minutes: Option<f64>| {
         let name = mode_name(mode);
+        // an earlier demo's checkpoints would outlive a run that stops at fewer steps and be
+        // taken as this one's newest, and its metrics would be plotted with this run's (the
+        // teacher cache and aux LM beside them are reused)
+        let dir = args.out.join(format!("train-{name}"));
+        for old in [dir.join("checkpoints"), dir.join(train::run::METRICS_FILE)] {
+            let removed = if old.is_dir() {
+                std::fs::remove_dir_all(&old)
+            } else {
+                std::fs::remove_file(&old)
+            };
+            match removed {
+                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+                    return Err(anyhow::anyhow!("removing {}: {e}", old.display()))
+                }
+                _ => {}
+            }
+        }
         let mut o = vec![
             format!("data.dataset={}", demos.display()),
             format!(
@@ -261,23 +311,31 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             format!("model.cot={name}"),
             format!("model.vlm={}", root.join("fixtures/qwen3vl_tiny").display()),
         ];
+        if let Some(m) = minutes {
+            o.push(format!("optim.minutes={m:.3}"));
+        }
         if args.jobs > 1 {
             // each child process has one core's share: no replicas on threads of its own
             o.push("optim.data_parallel=1".into());
         }
         o.extend(args.overrides.iter().cloned());
-        o
+        Ok(o)
     };
     let config_path = root.join("configs/sim_demo.toml");
     let mut results: Vec<(CotMode, Rates)> = Vec::new();
     if args.jobs <= 1 {
         for &mode in &variants {
             let name = mode_name(mode);
+            let minutes = training_minutes()?;
             next(format!(
-                "training cot = {name}, {} steps (aux LM pretraining first when the linguistic stream is on)",
-                args.steps
+                "training cot = {name}, {} (aux LM pretraining first when the linguistic stream is on)",
+                match minutes {
+                    Some(m) => format!("as many steps as fit in {m:.1} min, at most {}", args.steps),
+                    None => format!("{} steps", args.steps),
+                }
             ));
-            let cfg = train::config::TrainConfig::load(&config_path, &train_overrides(mode))?;
+            let cfg =
+                train::config::TrainConfig::load(&config_path, &fresh_training(mode, minutes)?)?;
             let summary = train::run::run(&cfg, false, tch::Device::Cpu, !args.json)?;
             println!(
                 "      {} steps in {:.1} min, final loss {:.4}",
@@ -304,6 +362,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             args.steps
         ));
         let exe = std::env::current_exe().context("locating the dualcot binary")?;
+        let minutes = training_minutes()?;
         let queue = std::sync::Mutex::new(variants.clone());
         let done = std::sync::Mutex::new(Vec::new());
         std::thread::scope(|scope| {
@@ -312,14 +371,9 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                     let Some(mode) = queue.lock().map(|mut q| q.pop()).ok().flatten() else {
                         return;
                     };
-                    let r = variant_in_children(
-                        &exe,
-                        &config_path,
-                        &train_overrides(mode),
-                        mode,
-                        args,
-                        eval.seed,
-                    );
+                    let r = fresh_training(mode, minutes).and_then(|o| {
+                        variant_in_children(&exe, &config_path, &o, mode, args, eval.seed)
+                    });
                     if let Ok(mut d) = done.lock() {
                         d.push((mode, r));
                     }
@@ -377,7 +431,12 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     if args.json {
         let variants: serde_json::Map<String, serde_json::Value> = results
             .iter()
-            .map(|(m, r)| (mode_name(*m).to_string(), r.json()))
+            .map(|(m, r)| {
+                let mut v = r.json();
+                v["steps"] =
+                    trained_steps(&args.out.join(format!("train-{}", mode_name(*m)))).into();
+                (mode_name(*m).to_string(), v)
+            })
             .collect();
         let json = serde_json::json!({
             "variants": variants,
@@ -389,6 +448,12 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         println!("{json}");
     }
     Ok(())
+}
+
+/// The step of a training output directory's newest checkpoint (what the budget let it train).
+fn trained_steps(dir: &Path) -> Option<u64> {
+    let list = train::checkpoint::Checkpointer::new(dir, 1).list().ok()?;
+    list.last().map(|(step, _)| *step)
 }
 
 /// The paper's Table 4 layout: one row per policy, one column per suite, then the average.

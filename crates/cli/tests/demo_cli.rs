@@ -83,6 +83,8 @@ fn check_json(stdout: &str, modes: &[&str]) {
     };
     for mode in modes {
         check(&json["variants"][mode], mode);
+        // --steps 2 caps the 20-minute budget's steps (and is exact under --ablation)
+        assert_eq!(json["variants"][mode]["steps"].as_u64(), Some(2), "{mode}");
     }
     check(&json["expert"], "expert");
     check(&json["random"], "random");

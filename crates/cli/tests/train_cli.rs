@@ -262,3 +262,93 @@ fn bad_config_keys_and_overrides_are_named() {
         "{err}"
     );
 }
+
+#[test]
+fn a_minutes_budget_plans_the_total_so_the_decay_ends_at_the_floor_and_a_resume_keeps_it() {
+    let dataset = tmp("train-cli-budget-demos");
+    common::record_goal_demos(&dataset);
+    let out_dir = tmp("train-cli-budget");
+    let budget = |resume: bool| {
+        let mut cmd = train_cmd(&dataset, &out_dir, resume);
+        // far more steps than 15 s allow: the budget, not optim.steps, ends the run
+        for set in [
+            "optim.minutes=0.25",
+            "optim.steps=100000",
+            "output.checkpoint_every=50",
+        ] {
+            cmd.args(["--set", set]);
+        }
+        let out = cmd.output().unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(
+            out.status.success(),
+            "{stdout}\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        stdout
+    };
+    let stdout = budget(false);
+    let first_plan: u64 = stdout
+        .lines()
+        .find_map(|l| l.strip_prefix("optim.minutes = 0.25: "))
+        .and_then(|rest| rest.split(", so ").nth(1)?.split(' ').next()?.parse().ok())
+        .unwrap_or_else(|| panic!("no budget line in:\n{stdout}"));
+    assert!(
+        first_plan < 100_000,
+        "the first plan took all {first_plan} steps"
+    );
+    let records: Vec<serde_json::Value> = std::fs::read_to_string(out_dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    // later plans may move the total; the run ends at the last one
+    let total = records.len() as u64;
+    assert!((30..100_000).contains(&total), "{total} steps");
+    let last = records.last().unwrap();
+    assert_eq!(
+        last["step"].as_u64(),
+        Some(total - 1),
+        "one record per step"
+    );
+    assert_eq!(last["total_steps"].as_u64(), Some(total));
+    assert_eq!(
+        records[0]["total_steps"].as_u64(),
+        Some(100_000),
+        "before the first plan"
+    );
+    // the last step's learning rate is the schedule's with the fixed total: the cosine ended
+    let schedule = train::schedule::Schedule {
+        warmup_steps: 2,
+        total_steps: total,
+        floor: 0.1,
+    };
+    let factor = last["lr_factor"].as_f64().unwrap();
+    assert!(
+        (factor - schedule.factor(total - 1)).abs() < 1e-12,
+        "last lr factor {factor}, schedule {}",
+        schedule.factor(total - 1)
+    );
+    let ckpt = train::checkpoint::Checkpointer::new(&out_dir, 2);
+    let newest = ckpt.list().unwrap().pop().unwrap();
+    assert_eq!(newest.0, total);
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(newest.1.join(train::checkpoint::TRAINER_STATE)).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(state["extra"]["budget_total_steps"].as_u64(), Some(total));
+
+    // resumed with a fresh 15 s: the saved total holds, so there is nothing left to train
+    let stdout = budget(true);
+    assert!(
+        stdout.contains(&format!("at step {total}")) && !stdout.contains("optim.minutes = "),
+        "{stdout}"
+    );
+    let after = std::fs::read_to_string(out_dir.join("metrics.jsonl")).unwrap();
+    assert_eq!(
+        after.lines().count() as u64,
+        total,
+        "the resume trained more"
+    );
+    assert_eq!(ckpt.list().unwrap().pop().unwrap().0, total);
+}

@@ -172,7 +172,17 @@ pub struct OptimSection {
     pub beta1: f64,
     #[serde(default = "beta2")]
     pub beta2: f64,
+    /// Training steps; with `minutes`, the most the run may take.
     pub steps: u64,
+    /// Wall-clock budget of the whole `train` command in minutes (aux-LM pretraining, caches
+    /// and steps). The run times its steps until the warm-up ends (at least 30 steps; the
+    /// warm-up's learning rate does not depend on the total), sets the total to what fits (at
+    /// most `steps`) and plans again every 250 steps from the last ones' pace, so the cosine
+    /// decay ends at the floor when the time is up. The total is saved with every checkpoint
+    /// and `--resume` keeps it; runs on machines of different speed train different step
+    /// counts (`total_steps` in metrics.jsonl). Off when absent: exactly `steps`.
+    #[serde(default)]
+    pub minutes: Option<f64>,
     #[serde(default)]
     pub warmup_steps: u64,
     /// Final learning rate as a fraction of the peak (cosine decay).
@@ -302,6 +312,11 @@ impl TrainConfig {
             return Err(format!(
                 "optim.data_parallel must be positive and divide optim.batch_size ({}), got {}",
                 o.batch_size, o.data_parallel
+            ));
+        }
+        if let Some(m) = o.minutes.filter(|m| !(m.is_finite() && *m > 0.0)) {
+            return Err(format!(
+                "optim.minutes must be a positive number of minutes, got {m}"
             ));
         }
         if let Some(d) = o.ema_decay.filter(|d| !(*d > 0.0 && *d < 1.0)) {

@@ -10,6 +10,7 @@
 
 pub mod aux_pretrain;
 pub mod batch;
+pub mod budget;
 pub mod checkpoint;
 pub mod config;
 pub mod cot_match;

@@ -5,6 +5,7 @@
 
 use crate::aux_pretrain::{pretrain_aux_lm, save_aux_lm, PretrainConfig};
 use crate::batch::{BatchBuilder, TeacherInput};
+use crate::budget::StepBudget;
 use crate::checkpoint::{restore, Checkpointer, TrainerState};
 use crate::config::{TeacherSection, TrainConfig};
 use crate::ema::Ema;
@@ -382,7 +383,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     let params = policy_parameters(&policy);
     let mut ema = o.ema_decay.map(|d| Ema::new(&params, d)).transpose()?;
     let mut opt = AdamW::new(params, opt_cfg)?;
-    let schedule = Schedule {
+    let mut schedule = Schedule {
         warmup_steps: o.warmup_steps,
         total_steps: o.steps,
         floor: o.lr_floor,
@@ -393,13 +394,32 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     };
     let mut step = 0u64;
     let mut nan_steps = 0u64;
+    // the total `optim.minutes` fixed, once it has
+    let mut budget_total: Option<u64> = None;
     if let Some(dir) = &resume_from {
         let state = restore(dir, &policy.vs, &mut opt, ema.as_mut())?;
         step = state.step;
         nan_steps = state.extra["nan_steps"].as_u64().unwrap_or(0);
         opt.step = state.extra["optimizer_step"].as_u64().unwrap_or(step);
+        if o.minutes.is_some() {
+            budget_total = state.extra["budget_total_steps"].as_u64();
+        }
         println!("resumed from {} at step {step}", dir.display());
     }
+    // `optim.minutes`: the total is planned from the pace at the end of the warm-up and again
+    // every few hundred steps; a resume keeps the last saved total, one before the first plan
+    // times its own steps against a fresh budget
+    let mut budget = o.minutes.map(|m| match budget_total {
+        Some(total) => {
+            schedule.total_steps = total;
+            StepBudget::fixed()
+        }
+        None => StepBudget::new(
+            start + std::time::Duration::from_secs_f64(m * 60.0),
+            step,
+            o.warmup_steps,
+        ),
+    });
     // copies of the policy for the other cores, made after a resume so they start from its weights
     let replicas = match o.data_parallel {
         0 | 1 => None,
@@ -470,6 +490,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                 opt: &AdamW,
                 ema: Option<&Ema>,
                 step: u64,
+                budget_total: Option<u64>,
                 nan_steps: u64|
      -> Result<PathBuf> {
         let state = TrainerState {
@@ -477,6 +498,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
             extra: serde_json::json!({
                 "nan_steps": nan_steps,
                 "optimizer_step": opt.step,
+                "budget_total_steps": budget_total,
                 "ema_updates": ema.map_or(0, |e| e.updates),
             }),
         };
@@ -488,7 +510,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     let mut last_step = Instant::now();
     // main-thread time turning samples into tensors (images, tokens, teacher features)
     let mut batch_seconds = 0.0;
-    while step < o.steps && error.is_none() {
+    while step < schedule.total_steps && error.is_none() {
         let micro = step * o.grad_accumulation as u64 + pending_batches as u64;
         let (epoch, first) = (
             micro / per_epoch as u64,
@@ -555,7 +577,34 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
             let samples_per_s = (o.batch_size * o.grad_accumulation) as f64 / step_seconds;
             let batch_ms = std::mem::take(&mut batch_seconds) * 1e3;
             last_step = Instant::now();
-            if step.is_multiple_of(cfg.output.log_every) || step == o.steps {
+            if let Some(d) = budget
+                .as_mut()
+                .and_then(|b| b.after_step(step, last_step, o.steps))
+            {
+                let first = budget_total.is_none();
+                schedule.total_steps = d.total_steps;
+                budget_total = Some(d.total_steps);
+                let line = format!(
+                    "optim.minutes = {}: {:.0} ms per step over {} steps, so {} steps fit (at most optim.steps = {})",
+                    o.minutes.unwrap_or_default(),
+                    d.seconds_per_step * 1e3,
+                    d.timed_steps,
+                    d.total_steps,
+                    o.steps
+                );
+                if let Some(b) = &bar {
+                    b.set_length(d.total_steps);
+                }
+                // the first plan is printed; later ones are in metrics.jsonl (`total_steps`)
+                if first {
+                    match &bar {
+                        Some(b) if !b.is_hidden() => b.println(line),
+                        _ => println!("{line}"),
+                    }
+                }
+            }
+            let last = step == schedule.total_steps;
+            if step.is_multiple_of(cfg.output.log_every) || last {
                 let mut record = serde_json::to_value(&report).unwrap_or_default();
                 record["lr_vlm"] = serde_json::json!(o.lr_vlm * report.lr_factor);
                 record["lr_cot"] = serde_json::json!(o.lr_cot * report.lr_factor);
@@ -563,6 +612,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                 record["samples_per_s"] = serde_json::json!(samples_per_s);
                 record["step_ms"] = serde_json::json!(step_seconds * 1e3);
                 record["batch_ms"] = serde_json::json!(batch_ms);
+                record["total_steps"] = serde_json::json!(schedule.total_steps);
                 if let Err(e) = metrics.log(&record) {
                     error = Some(e);
                     return Ok(Flow::Stop);
@@ -578,8 +628,15 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                     report.linguistic.map_or("-".into(), |v| format!("{v:.3}"))
                 ));
             }
-            if step.is_multiple_of(cfg.output.checkpoint_every) || step == o.steps {
-                match save(&policy, &opt, ema.as_ref(), step, nan_steps) {
+            if step.is_multiple_of(cfg.output.checkpoint_every) || last {
+                match save(
+                    &policy,
+                    &opt,
+                    ema.as_ref(),
+                    step,
+                    budget_total,
+                    nan_steps,
+                ) {
                     Ok(dir) => last_ckpt = dir,
                     Err(e) => {
                         error = Some(e);
@@ -591,7 +648,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                     eprintln!("step {step}: plots not written: {e}");
                 }
             }
-            Ok(if step >= o.steps {
+            Ok(if step >= schedule.total_steps {
                 Flow::Stop
             } else {
                 Flow::Continue
