@@ -527,18 +527,14 @@ fn versus_random(label: &str, r: &Rates, random: &Rates) -> String {
             not.push(suite.name.as_str());
         }
     }
-    let list = |v: &[&str]| {
-        if v.is_empty() {
-            "none".to_string()
-        } else {
-            v.join(", ")
-        }
+    let verdict = match (above.is_empty(), not.is_empty()) {
+        (false, true) => "every suite".to_string(),
+        (true, _) => format!("none ({})", not.join(", ")),
+        (false, false) => format!("{}, not on {}", above.join(", "), not.join(", ")),
     };
     format!(
-        "{label} against random, one-sided Fisher exact p: {}; above it at p < 0.05 on {}, not on {}",
-        ps.join(", "),
-        list(&above),
-        list(&not)
+        "{label} against random, one-sided Fisher exact p: {}; above it at p < 0.05 on {verdict}",
+        ps.join(", ")
     )
 }
 
@@ -678,7 +674,9 @@ mod tests {
         );
         let more = rates(&[("spatial", 19, 30), ("long", 12, 120)]);
         let random120 = rates(&[("spatial", 0, 30), ("long", 0, 120)]);
-        assert!(versus_random("both", &more, &random120).ends_with("on spatial, long, not on none"));
+        assert!(versus_random("both", &more, &random120).ends_with("at p < 0.05 on every suite"));
+        let few = rates(&[("spatial", 1, 30), ("long", 0, 30)]);
+        assert!(versus_random("both", &few, &random).ends_with("on none (spatial, long)"));
     }
 
     #[test]
