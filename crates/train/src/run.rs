@@ -394,7 +394,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     };
     let mut step = 0u64;
     let mut nan_steps = 0u64;
-    // the total `optim.minutes` fixed, once it has
+    // the latest total `optim.minutes` planned, once it has planned one
     let mut budget_total: Option<u64> = None;
     if let Some(dir) = &resume_from {
         let state = restore(dir, &policy.vs, &mut opt, ema.as_mut())?;
