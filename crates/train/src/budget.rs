@@ -27,8 +27,6 @@ pub struct StepBudget {
     first_timed: u64,
     /// Where the pace of the next plan is timed from (step count, time).
     window: Option<(u64, Instant)>,
-    /// A resumed run keeps the total it saved.
-    fixed: bool,
 }
 
 /// A plan: the total, and the pace it came from.
@@ -49,23 +47,12 @@ impl StepBudget {
             plan_at: warmup_steps.max(first_timed + MIN_TIMED_STEPS),
             first_timed,
             window: None,
-            fixed: false,
         }
-    }
-
-    /// A budget whose total is kept as it is (a resumed run that saved one).
-    pub fn fixed() -> Self {
-        let mut b = Self::new(Instant::now(), 0, 0);
-        b.fixed = true;
-        b
     }
 
     /// Called when step count `step` has been reached at `now`; returns a plan at the end of
     /// the warm-up and every [`REPLAN_EVERY`] steps after it.
     pub fn after_step(&mut self, step: u64, now: Instant, cap: u64) -> Option<Decision> {
-        if self.fixed {
-            return None;
-        }
         if step == self.first_timed {
             self.window = Some((step, now));
         }
@@ -173,6 +160,5 @@ mod tests {
             .after_step(40 + UNTIMED_STEPS + MIN_TIMED_STEPS, t0, 1000)
             .expect("decided");
         assert_eq!(d.timed_steps, MIN_TIMED_STEPS);
-        assert!(StepBudget::fixed().after_step(100, t0, 1000).is_none());
     }
 }

@@ -409,17 +409,17 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     // `optim.minutes`: the total is planned from the pace at the end of the warm-up and again
     // every few hundred steps; a resume keeps the last saved total, one before the first plan
     // times its own steps against a fresh budget
-    let mut budget = o.minutes.map(|m| match budget_total {
-        Some(total) => {
-            schedule.total_steps = total;
-            StepBudget::fixed()
-        }
-        None => StepBudget::new(
+    if let Some(total) = budget_total {
+        schedule.total_steps = total;
+    }
+    let mut budget = match (o.minutes, budget_total) {
+        (Some(m), None) => Some(StepBudget::new(
             start + std::time::Duration::from_secs_f64(m * 60.0),
             step,
             o.warmup_steps,
-        ),
-    });
+        )),
+        _ => None,
+    };
     // copies of the policy for the other cores, made after a resume so they start from its weights
     let replicas = match o.data_parallel {
         0 | 1 => None,
