@@ -2,8 +2,8 @@
 //! demonstrations (LeRobot v3.0), pretrain the tiny aux LM on their CoT, train a small
 //! DualCoT-VLA (simulator-depth teacher, cot = both), evaluate it closed-loop on all four
 //! suites, and print its success next to the scripted expert and a random policy. With
-//! `--ablation` the other three CoT modes are trained with the same seed and budget and the
-//! paper's Table 4 layout is printed.
+//! `--ablation` the other three CoT modes are trained with the same seed and as many steps as
+//! `both` took within the budget, and the paper's Table 4 layout is printed.
 
 use crate::sim_policy::CheckpointPolicy;
 use anyhow::{Context, Result};
@@ -22,14 +22,14 @@ pub struct DemoArgs {
     /// Camera image side in pixels (recording, training and evaluation).
     #[arg(long, default_value_t = 64)]
     pub resolution: u32,
-    /// Training steps per variant: the most the default run takes within `--minutes`, exactly
-    /// this many with `--minutes 0` or `--ablation`.
+    /// Training steps per variant: the most `cot = both` takes within `--minutes`, exactly this
+    /// many with `--minutes 0`.
     #[arg(long, default_value_t = 4400)]
     pub steps: u64,
     /// Wall-clock budget of the whole run in minutes: training takes as many steps as fit in
     /// what is left after recording, less a reserve for the evaluation (`optim.minutes`; 2-core
-    /// machines here differ in speed by 1.5x). 0 = no budget. Not used by `--ablation`, whose
-    /// variants train the same number of steps.
+    /// machines here differ in speed by 1.5x). 0 = no budget. Under `--ablation` it budgets
+    /// `cot = both`, trained first, and the other variants train as many steps as it did.
     #[arg(long, default_value_t = 20.0)]
     pub minutes: f64,
     /// Evaluation episodes per task.
@@ -70,8 +70,9 @@ pub struct DemoArgs {
     /// Seed of training (initialisation, batches, noise) and of the evaluation episodes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Also train cot = none, visual and linguistic with the same seed and budget and print
-    /// the paper's Table 4 layout.
+    /// Also train cot = none, visual and linguistic with the same seed and as many steps as
+    /// `cot = both` (equal steps, not equal minutes: `none` steps ~30 % faster), and print the
+    /// paper's Table 4 layout.
     #[arg(long)]
     pub ablation: bool,
     /// Variants trained and evaluated side by side, each in its own `dualcot` child process on
@@ -257,7 +258,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         max_steps: args.eval_max_steps,
         ..sim::EvalConfig::default()
     };
-    let budgeted = !args.ablation && args.minutes > 0.0;
+    let budgeted = args.minutes > 0.0;
     if !(args.minutes.is_finite() && args.minutes >= 0.0) {
         anyhow::bail!(
             "--minutes must be a number of minutes >= 0, got {}",
@@ -281,7 +282,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         Ok(Some(left))
     };
     // clears a variant's old checkpoints and gives its training's config overrides
-    let fresh_training = |mode: CotMode, minutes: Option<f64>| {
+    let fresh_training = |mode: CotMode, minutes: Option<f64>, steps: u64| {
         let name = mode_name(mode);
         // an earlier demo's checkpoints would outlive a run that stops at fewer steps and be
         // taken as this one's newest, and its metrics would be plotted with this run's (the
@@ -306,7 +307,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                 "output.dir={}",
                 args.out.join(format!("train-{name}")).display()
             ),
-            format!("optim.steps={}", args.steps),
+            format!("optim.steps={steps}"),
             format!("optim.seed={}", args.seed),
             format!("model.cot={name}"),
             format!("model.vlm={}", root.join("fixtures/qwen3vl_tiny").display()),
@@ -322,21 +323,36 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         Ok(o)
     };
     let config_path = root.join("configs/sim_demo.toml");
+    // With a budget `both` trains first, within it, and every other variant then trains as many
+    // steps as it did; without one every variant trains exactly --steps.
+    let mut order = variants.clone();
+    order.sort_by_key(|m| *m != CotMode::Both);
+    let both_dir = args.out.join("train-both");
     let mut results: Vec<(CotMode, Rates)> = Vec::new();
     if args.jobs <= 1 {
-        for &mode in &variants {
+        let mut steps = args.steps;
+        for &mode in &order {
             let name = mode_name(mode);
-            let minutes = training_minutes()?;
+            let minutes = match mode {
+                CotMode::Both => training_minutes()?,
+                _ => None,
+            };
             next(format!(
                 "training cot = {name}, {} (aux LM pretraining first when the linguistic stream is on)",
                 match minutes {
                     Some(m) => format!("as many steps as fit in {m:.1} min, at most {}", args.steps),
-                    None => format!("{} steps", args.steps),
+                    None if budgeted => format!("{steps} steps, as many as cot = both"),
+                    None => format!("{steps} steps"),
                 }
             ));
-            let cfg =
-                train::config::TrainConfig::load(&config_path, &fresh_training(mode, minutes)?)?;
+            let cfg = train::config::TrainConfig::load(
+                &config_path,
+                &fresh_training(mode, minutes, steps)?,
+            )?;
             let summary = train::run::run(&cfg, false, tch::Device::Cpu, !args.json)?;
+            if mode == CotMode::Both {
+                steps = summary.steps;
+            }
             println!(
                 "      {} steps in {:.1} min, final loss {:.4}",
                 summary.steps,
@@ -356,22 +372,39 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         }
     } else {
         next(format!(
-            "training and evaluating {} variants, {} at a time in child processes, {} steps each",
+            "training and evaluating {} variants, {} at a time in child processes, {}",
             variants.len(),
             args.jobs,
-            args.steps
+            if budgeted {
+                format!(
+                    "cot = both first within the budget (at most {} steps), then the others as \
+                     many steps",
+                    args.steps
+                )
+            } else {
+                format!("{} steps each", args.steps)
+            }
         ));
         let exe = std::env::current_exe().context("locating the dualcot binary")?;
-        let minutes = training_minutes()?;
-        let queue = std::sync::Mutex::new(variants.clone());
-        let done = std::sync::Mutex::new(Vec::new());
+        let mut first = Vec::new();
+        let mut steps = args.steps;
+        if budgeted {
+            // a failure here stops the run before the others train
+            let o = fresh_training(CotMode::Both, training_minutes()?, steps)?;
+            let r = variant_in_children(&exe, &config_path, &o, CotMode::Both, args, eval.seed)?;
+            steps = trained_steps(&both_dir).unwrap_or(steps);
+            first.push((CotMode::Both, Ok(r)));
+            order.retain(|m| *m != CotMode::Both);
+        }
+        let queue = std::sync::Mutex::new(order);
+        let done = std::sync::Mutex::new(first);
         std::thread::scope(|scope| {
             for _ in 0..args.jobs.min(variants.len()) {
                 scope.spawn(|| loop {
                     let Some(mode) = queue.lock().map(|mut q| q.pop()).ok().flatten() else {
                         return;
                     };
-                    let r = fresh_training(mode, minutes).and_then(|o| {
+                    let r = fresh_training(mode, None, steps).and_then(|o| {
                         variant_in_children(&exe, &config_path, &o, mode, args, eval.seed)
                     });
                     if let Ok(mut d) = done.lock() {
@@ -380,16 +413,15 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                 });
             }
         });
-        let mut done = done.into_inner().unwrap_or_default();
-        done.sort_by_key(|(m, _)| variants.iter().position(|v| v == m));
-        for (mode, r) in done {
+        for (mode, r) in done.into_inner().unwrap_or_default() {
             results.push((mode, r?));
         }
     }
+    results.sort_by_key(|(m, _)| variants.iter().position(|v| v == m));
     let both_checkpoint = results
         .iter()
         .any(|(m, _)| *m == CotMode::Both)
-        .then(|| train::checkpoint::resolve(&args.out.join("train-both")))
+        .then(|| train::checkpoint::resolve(&both_dir))
         .transpose()?;
     next("evaluating the scripted expert and a random policy".into());
     let expert = sim::evaluate(sim::make_policy("expert", eval.seed)?.as_mut(), &eval)?;

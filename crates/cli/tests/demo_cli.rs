@@ -83,7 +83,7 @@ fn check_json(stdout: &str, modes: &[&str]) {
     };
     for mode in modes {
         check(&json["variants"][mode], mode);
-        // --steps 2 caps the 20-minute budget's steps (and is exact under --ablation)
+        // --steps 2 caps the 20-minute budget's steps for both, and the others train as many
         assert_eq!(json["variants"][mode]["steps"].as_u64(), Some(2), "{mode}");
     }
     check(&json["expert"], "expert");
@@ -103,6 +103,21 @@ fn demo_ablation_smoke_prints_the_documented_json() {
     let stdout = smoke_demo(&out, &["--ablation"]);
     let modes = ["none", "visual", "linguistic", "both"];
     check_json(&stdout, &modes);
+    // under the budget cot = both trains first and the others take its step count
+    let stage = |mode: &str| {
+        stdout
+            .find(&format!("training cot = {mode}, "))
+            .unwrap_or_else(|| panic!("no training stage for cot = {mode} in:\n{stdout}"))
+    };
+    for mode in ["none", "visual", "linguistic"] {
+        assert!(stage("both") < stage(mode), "{mode} trained before both");
+        assert!(
+            stdout.contains(&format!(
+                "training cot = {mode}, 2 steps, as many as cot = both"
+            )),
+            "cot = {mode} did not take both's steps:\n{stdout}"
+        );
+    }
     for mode in modes {
         assert!(out.join(format!("report-{mode}/report.md")).is_file());
     }
