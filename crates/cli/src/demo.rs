@@ -323,8 +323,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         Ok(o)
     };
     let config_path = root.join("configs/sim_demo.toml");
-    // With a budget `both` trains first, within it, and every other variant then trains as many
-    // steps as it did; without one every variant trains exactly --steps.
+    // `both` trains first: with a budget it takes what fits and every other variant then trains
+    // as many steps as it did; without one every variant trains exactly --steps.
     let mut order = variants.clone();
     order.sort_by_key(|m| *m != CotMode::Both);
     let both_dir = args.out.join("train-both");
