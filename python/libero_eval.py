@@ -157,18 +157,41 @@ def preprocess_image(img, size: int, mode: str):
     return image_tools.convert_to_uint8(out)
 
 
-def build_observation(obs: dict, prompt: str, size: int, mode: str) -> dict:
+# The request keys openpi's LIBERO example sends, and the LIBERO camera behind each.
+LIBERO_CAMERAS = {"observation/image": "agentview_image", "observation/wrist_image": "robot0_eye_in_hand_image"}
+LIBERO_STATE = "observation/state"
+
+
+def request_layout(meta: dict) -> tuple[list[str], str | None]:
+    """The image keys and state key the server's metadata asks for (`image_keys`, `state_keys`,
+    as `dualcot serve` announces them); openpi's LIBERO layout when it names none."""
+    image_keys = meta.get("image_keys")
+    if image_keys is None:
+        print("the server's metadata names no image_keys: sending openpi's LIBERO layout", flush=True)
+        return list(LIBERO_CAMERAS), LIBERO_STATE
+    unknown = [k for k in image_keys if k not in LIBERO_CAMERAS]
+    if unknown:
+        raise SystemExit(
+            f"error: the server asks for image key(s) {unknown}; LIBERO provides {sorted(LIBERO_CAMERAS)}"
+            " (serve with --image-key DATASET_KEY=observation/image to rename a camera)"
+        )
+    state_keys = meta.get("state_keys") or []
+    if len(state_keys) > 1 or (state_keys and state_keys[0] != LIBERO_STATE):
+        raise SystemExit(f"error: the server asks for state key(s) {state_keys}; LIBERO provides {LIBERO_STATE}")
+    return list(image_keys), (state_keys[0] if state_keys else None)
+
+
+def build_observation(obs: dict, prompt: str, size: int, mode: str, layout) -> dict:
     import numpy as np
 
-    state = np.concatenate(
-        (obs["robot0_eef_pos"], quat2axisangle(obs["robot0_eef_quat"]), obs["robot0_gripper_qpos"])
-    ).astype(np.float32)
-    return {
-        "observation/image": preprocess_image(obs["agentview_image"], size, mode),
-        "observation/wrist_image": preprocess_image(obs["robot0_eye_in_hand_image"], size, mode),
-        "observation/state": state,
-        "prompt": str(prompt),
-    }
+    image_keys, state_key = layout
+    element = {key: preprocess_image(obs[LIBERO_CAMERAS[key]], size, mode) for key in image_keys}
+    if state_key is not None:
+        element[state_key] = np.concatenate(
+            (obs["robot0_eef_pos"], quat2axisangle(obs["robot0_eef_quat"]), obs["robot0_gripper_qpos"])
+        ).astype(np.float32)
+    element["prompt"] = str(prompt)
+    return element
 
 
 def actions_from_reply(reply: dict, replan: int):
@@ -201,7 +224,7 @@ def connect(args):
             time.sleep(1.0)
 
 
-def run_episode(env, client, init_state, prompt: str, args, max_steps: int) -> dict:
+def run_episode(env, client, init_state, prompt: str, args, max_steps: int, layout) -> dict:
     import numpy as np
 
     env.reset()
@@ -217,9 +240,9 @@ def run_episode(env, client, init_state, prompt: str, args, max_steps: int) -> d
             env_s += time.perf_counter() - t0
             t += 1
             continue
-        element = build_observation(obs, prompt, args.image_size, args.resize)
-        if args.video_out is not None:
-            frames.append(element["observation/image"])
+        element = build_observation(obs, prompt, args.image_size, args.resize, layout)
+        if args.video_out is not None and layout[0]:
+            frames.append(element[layout[0][0]])
         if not plan:
             t0 = time.perf_counter()
             reply = client.infer(element)
@@ -268,6 +291,7 @@ def main(argv=None) -> int:
     client = connect(args)
     meta = client.get_server_metadata()
     print("METADATA " + json.dumps(meta, sort_keys=True, default=str), flush=True)
+    layout = request_layout(meta)
 
     results = []
     wall0 = time.perf_counter()
@@ -283,7 +307,7 @@ def main(argv=None) -> int:
             env.seed(args.seed)
             for trial in range(args.trials):
                 t0 = time.perf_counter()
-                r = run_episode(env, client, init_states[trial], task.language, args, max_steps)
+                r = run_episode(env, client, init_states[trial], task.language, args, max_steps, layout)
                 frames = r.pop("frames")
                 r.update(
                     suite=args.suite,

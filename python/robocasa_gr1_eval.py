@@ -178,12 +178,28 @@ def instruction(obs: dict, key: str, fallback: str) -> str:
     return str(v)
 
 
+def check_layout(meta: dict) -> bool:
+    """The server's metadata (`image_keys`, `state_keys`, as `dualcot serve` announces them)
+    against what GR1 gives: one ego view and the joint state. Returns whether to send the state;
+    a server that names no keys gets both."""
+    image_keys = meta.get("image_keys")
+    if image_keys is not None and len(image_keys) != 1:
+        raise SystemExit(
+            f"error: the server's policy takes {len(image_keys)} images ({', '.join(image_keys)});"
+            " RoboCasa GR1 gives one ego view"
+        )
+    state_keys = meta.get("state_keys")
+    return state_keys is None or len(state_keys) > 0
+
+
 def example(obs: dict, args, lang: str) -> dict:
-    return {
+    ex = {
         "image": [ego_image(obs, args.image_key, args.image_size)],
         "lang": lang,
-        "state": encode_state(joint_positions(obs), args.state_encoding),
     }
+    if args.send_state:
+        ex["state"] = encode_state(joint_positions(obs), args.state_encoding)
+    return ex
 
 
 def split_action(a) -> dict:
@@ -397,6 +413,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     client = StarVlaClient(args.host, args.port, args.api_key)
     print("METADATA " + json.dumps(client.metadata, sort_keys=True, default=str), flush=True)
+    args.send_state = check_layout(client.metadata)
     try:
         return dry_run(client, args) if args.dry_run is not None else evaluate(client, args)
     finally:

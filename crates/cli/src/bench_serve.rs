@@ -82,8 +82,9 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
 }
 
-/// A fixed LIBERO-shaped observation: two gradient frames, a state, an instruction.
-fn observation(size: usize, state_dim: usize) -> Observation {
+/// A fixed observation in the checkpoint's layout: a gradient frame per camera, a state when
+/// it takes one, an instruction.
+fn observation(size: usize, schema: &ObservationSchema) -> Observation {
     let frame = |name: &str, phase: usize| Image {
         name: name.into(),
         height: size,
@@ -93,11 +94,12 @@ fn observation(size: usize, state_dim: usize) -> Observation {
             .collect(),
     };
     Observation {
-        images: vec![
-            frame("observation/image", 0),
-            frame("observation/wrist_image", 90),
-        ],
-        state: Some((0..state_dim).map(|d| 0.05 * d as f32).collect()),
+        images: (schema.image_keys.iter().enumerate())
+            .map(|(i, key)| frame(key, 90 * i))
+            .collect(),
+        state: schema
+            .state_dim
+            .map(|dim| (0..dim).map(|d| 0.05 * d as f32).collect()),
         prompt: "put the red block on the plate".into(),
     }
 }
@@ -349,16 +351,14 @@ pub fn run(args: &ServeBenchArgs) -> Result<()> {
     tch::set_num_threads(args.threads);
     let dir = train::checkpoint::resolve(&args.checkpoint)?;
     let loaded = LoadedPolicy::load(&dir, tch::Device::Cpu)?;
-    let state_dim = loaded.policy.config.state_dim.unwrap_or(8) as usize;
-    let obs = observation(args.image_size, state_dim);
-    let base = server_config(&loaded);
-    let request = ObservationSchema {
-        image_size: None,
-        ..ObservationSchema::libero()
-    }
-    .to_openpi(&obs)
-    .map_err(anyhow::Error::msg)?;
-    let backend = Arc::new(CheckpointBackend::new(loaded, args.max_batch));
+    let base = server_config(&loaded.inputs, &[])?;
+    let obs = observation(args.image_size, &base.schema);
+    let request = base.schema.to_openpi(&obs).map_err(anyhow::Error::msg)?;
+    let backend = Arc::new(CheckpointBackend::new(
+        loaded,
+        base.schema.clone(),
+        args.max_batch,
+    ));
 
     let overhead = overhead_pairs(&base, &backend, &obs, &request, args)?;
     let counting = Arc::new(Counting {

@@ -1,5 +1,6 @@
-//! `dualcot init --preset tiny --out DIR [--schema libero|sim] [--seed N]`: a randomly
-//! initialised checkpoint that `serve`, `sim eval` and the benchmarks load like a trained one.
+//! `dualcot init --preset tiny --out DIR [--schema libero|sim] [--seed N] [--starvla-head CKPT]`:
+//! a randomly initialised checkpoint that `serve`, `sim eval` and the benchmarks load like a
+//! trained one, optionally with a starVLA checkpoint's action head.
 
 use anyhow::Result;
 use std::path::PathBuf;
@@ -20,6 +21,11 @@ pub struct InitArgs {
     /// Seed of the random weights.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Take the action head from a starVLA checkpoint
+    /// (`<run>/checkpoints/steps_N_model.safetensors`, its sizes from `<run>/config.yaml`): its
+    /// action and state dims and horizon replace the schema's.
+    #[arg(long, value_name = "CHECKPOINT")]
+    starvla_head: Option<PathBuf>,
 }
 
 pub fn run(args: &InitArgs) -> Result<()> {
@@ -27,6 +33,7 @@ pub fn run(args: &InitArgs) -> Result<()> {
         preset: args.preset.clone(),
         schema: args.schema.parse()?,
         seed: args.seed,
+        starvla_head: args.starvla_head.clone(),
     };
     let dir = init_checkpoint(&args.out, &spec)?;
     println!(

@@ -8,6 +8,7 @@ mod bench_serve;
 mod bench_train;
 mod data_cmd;
 mod demo;
+mod doctor;
 mod explain_cmd;
 mod init_cmd;
 mod probe_cmd;
@@ -66,6 +67,8 @@ enum Command {
         #[command(subcommand)]
         cmd: probe_cmd::ProbeCommand,
     },
+    /// What this machine gives dualcot: libtorch, its CUDA backend, devices, cuDNN, NCCL.
+    Doctor(doctor::DoctorArgs),
     /// Benchmarks.
     Bench {
         #[command(subcommand)]
@@ -122,5 +125,6 @@ fn run(cli: Cli) -> Result<()> {
         Command::TeacherFeatures(args) => teacher_features::run(&args),
         Command::Explain(args) => explain_cmd::run(&args),
         Command::Probe { cmd } => probe_cmd::run(cmd),
+        Command::Doctor(args) => doctor::run(&args),
     }
 }

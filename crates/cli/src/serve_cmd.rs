@@ -1,11 +1,13 @@
 //! `dualcot serve --checkpoint DIR`: a trained checkpoint behind the openpi websocket protocol
-//! (and starVLA's envelope), so LIBERO / robot clients use it unchanged.
+//! (and starVLA's envelope), so LIBERO / robot clients use it unchanged. The request layout
+//! comes from the checkpoint: one image key per camera it was trained on, its state key.
 
-use anyhow::Result;
-use serve::{ActionChunk, Observation, PolicyBackend, ServerConfig};
+use anyhow::{bail, Result};
+use serve::{ActionChunk, Observation, ObservationSchema, PolicyBackend, ServerConfig};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use train::inference::{ActInput, LoadedPolicy};
+use train::input_schema::{client_key, InputSchema};
 
 #[derive(clap::Args)]
 pub struct ServeArgs {
@@ -29,23 +31,30 @@ pub struct ServeArgs {
     /// --seed S` computes in-process. Without it the noise differs from run to run.
     #[arg(long)]
     seed: Option<u64>,
+    /// Serve the trained camera DATASET_KEY under the request key CLIENT_KEY (repeatable).
+    /// Default: `observation.images.X` is served as `observation/X` (openpi's LIBERO names),
+    /// any other key with its dots turned into slashes.
+    #[arg(long = "image-key", value_name = "DATASET_KEY=CLIENT_KEY")]
+    image_keys: Vec<String>,
 }
 
 /// The loaded policy as the server's backend: the server's worker hands it up to `max_batch`
 /// observations from concurrent clients, run as one batched forward pass.
 pub struct CheckpointBackend {
     policy: Mutex<LoadedPolicy>,
+    schema: ObservationSchema,
     horizon: usize,
     action_dim: usize,
     max_batch: usize,
 }
 
 impl CheckpointBackend {
-    pub fn new(loaded: LoadedPolicy, max_batch: usize) -> Self {
+    pub fn new(loaded: LoadedPolicy, schema: ObservationSchema, max_batch: usize) -> Self {
         Self {
             horizon: loaded.policy.config.horizon as usize,
             action_dim: loaded.policy.config.action_dim as usize,
             policy: Mutex::new(loaded),
+            schema,
             max_batch,
         }
     }
@@ -53,13 +62,15 @@ impl CheckpointBackend {
 
 impl PolicyBackend for CheckpointBackend {
     fn metadata(&self) -> serde_json::Value {
+        let state: Vec<&String> = self.schema.state_key.iter().collect();
         serde_json::json!({
             "model": "dualcot",
             "action_chunk_size": self.horizon,
             "action_dim": self.action_dim,
             "action_keys": ["actions"],
-            "state_keys": ["observation/state"],
-            "image_keys": ["observation/image", "observation/wrist_image"],
+            "state_keys": state,
+            "state_dim": self.schema.state_dim,
+            "image_keys": self.schema.image_keys,
         })
     }
 
@@ -123,27 +134,72 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         port: args.port,
         api_key: args.api_key.clone(),
         max_batch: args.max_batch,
-        ..server_config(&loaded)
+        ..server_config(&loaded.inputs, &args.image_keys)?
     };
     println!(
-        "serving {} on ws://{}:{} (horizon {horizon}, action dim {action_dim})",
+        "serving {} on ws://{}:{} (images {}; state {}; horizon {horizon}, action dim {action_dim})",
         dir.display(),
         args.host,
-        args.port
+        args.port,
+        cfg.schema.image_keys.join(", "),
+        cfg.schema.state_key.as_deref().unwrap_or("none"),
     );
     if let Some(seed) = args.seed {
         tch::manual_seed(seed as i64);
     }
-    let backend = CheckpointBackend::new(loaded, args.max_batch);
+    let backend = CheckpointBackend::new(loaded, cfg.schema.clone(), args.max_batch);
     serve::run(cfg, Arc::new(backend))?;
     Ok(())
 }
 
-/// The server settings a checkpoint implies: LIBERO keys, raw frames of any size (the VLM's
-/// processor resizes them), the checkpoint's state size.
-pub fn server_config(loaded: &LoadedPolicy) -> ServerConfig {
-    let mut cfg = ServerConfig::default();
-    cfg.schema.image_size = None;
-    cfg.schema.state_dim = loaded.policy.config.state_dim.map(|d| d as usize);
-    cfg
+/// The server settings a checkpoint implies: one request key per trained camera, in its order
+/// (renamed by `overrides`, `DATASET_KEY=CLIENT_KEY`), raw frames of any size (the VLM's
+/// processor resizes them), the checkpoint's state key and size.
+pub fn server_config(inputs: &InputSchema, overrides: &[String]) -> Result<ServerConfig> {
+    let mut renamed = std::collections::BTreeMap::new();
+    for o in overrides {
+        let Some((dataset, client)) = o
+            .split_once('=')
+            .filter(|(d, c)| !d.is_empty() && !c.is_empty())
+        else {
+            bail!("--image-key `{o}`: expected DATASET_KEY=CLIENT_KEY");
+        };
+        if !inputs.cameras.iter().any(|c| c == dataset) {
+            bail!(
+                "--image-key `{o}`: the checkpoint has no camera `{dataset}` (it was trained on {})",
+                inputs.cameras.join(", ")
+            );
+        }
+        if renamed
+            .insert(dataset.to_owned(), client.to_owned())
+            .is_some()
+        {
+            bail!("--image-key renames `{dataset}` twice");
+        }
+    }
+    let image_keys: Vec<String> = inputs
+        .cameras
+        .iter()
+        .map(|c| renamed.get(c).cloned().unwrap_or_else(|| client_key(c)))
+        .collect();
+    if let Some(dup) = image_keys
+        .iter()
+        .enumerate()
+        .find_map(|(i, k)| image_keys[..i].contains(k).then_some(k))
+    {
+        bail!(
+            "two cameras would be served under the same key `{dup}`; rename one with --image-key"
+        );
+    }
+    Ok(ServerConfig {
+        schema: ObservationSchema {
+            image_keys,
+            state_key: inputs.state.as_ref().map(|s| client_key(&s.key)),
+            state_dim: inputs.state.as_ref().map(|s| s.dim as usize),
+            require_state: inputs.state.is_some(),
+            image_size: None,
+            ..ObservationSchema::libero()
+        },
+        ..ServerConfig::default()
+    })
 }

@@ -9,14 +9,66 @@ use train::inference::{ActInput, LoadedPolicy};
 
 pub struct CheckpointPolicy {
     loaded: LoadedPolicy,
+    /// The simulator's camera for each of the checkpoint's cameras, in order.
+    cameras: Vec<SimCamera>,
 }
 
 impl CheckpointPolicy {
     pub fn load(dir: &Path) -> Result<Self> {
         let ckpt = train::checkpoint::resolve(dir)?;
-        Ok(Self {
-            loaded: LoadedPolicy::load(&ckpt, tch::Device::Cpu)?,
-        })
+        let loaded = LoadedPolicy::load(&ckpt, tch::Device::Cpu)?;
+        let cameras = loaded
+            .inputs
+            .cameras
+            .iter()
+            .map(|key| SimCamera::of_dataset_key(key))
+            .collect::<Result<_>>()?;
+        Ok(Self { loaded, cameras })
+    }
+}
+
+/// The embedded benchmark's two cameras. `sim record` writes them as the dataset features
+/// `observation.images.image` (agent view) and `observation.images.wrist_image`; a client sends
+/// them under those keys' openpi names (`train::input_schema::client_key`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SimCamera {
+    Agent,
+    Wrist,
+}
+
+impl SimCamera {
+    const KEYS: [(&'static str, SimCamera); 2] = [
+        ("observation.images.image", SimCamera::Agent),
+        ("observation.images.wrist_image", SimCamera::Wrist),
+    ];
+
+    pub fn of_dataset_key(key: &str) -> Result<Self> {
+        Self::find(key, |k| k.to_owned())
+    }
+
+    pub fn of_client_key(key: &str) -> Result<Self> {
+        Self::find(key, train::input_schema::client_key)
+    }
+
+    fn find(key: &str, name: impl Fn(&str) -> String) -> Result<Self> {
+        Self::KEYS
+            .iter()
+            .find(|(k, _)| name(k) == key)
+            .map(|&(_, c)| c)
+            .ok_or_else(|| {
+                let known: Vec<String> = Self::KEYS.iter().map(|(k, _)| name(k)).collect();
+                anyhow::anyhow!(
+                    "camera `{key}` is not one of the simulator's ({})",
+                    known.join(", ")
+                )
+            })
+    }
+
+    pub fn frame(self, obs: &Observation) -> &Option<SimRgb> {
+        match self {
+            SimCamera::Agent => &obs.agent_rgb,
+            SimCamera::Wrist => &obs.wrist_rgb,
+        }
     }
 }
 
@@ -59,15 +111,16 @@ impl Policy for CheckpointPolicy {
     fn act_batch(&mut self, obs: &[Observation]) -> Result<Vec<Vec<sim::world::Action>>, SimError> {
         let images = obs
             .iter()
-            .map(|o| Ok([to_image(&o.agent_rgb)?, to_image(&o.wrist_rgb)?]))
-            .collect::<Result<Vec<_>, SimError>>()?;
+            .map(|o| self.cameras.iter().map(|c| to_image(c.frame(o))).collect())
+            .collect::<Result<Vec<Vec<_>>, SimError>>()?;
+        let with_state = self.loaded.inputs.state.is_some();
         let inputs: Vec<ActInput> = images
             .iter()
             .zip(obs)
             .map(|(images, o)| ActInput {
                 images,
                 instruction: &o.instruction,
-                state: Some(&o.state),
+                state: with_state.then_some(&o.state[..]),
             })
             .collect();
         let chunks = self

@@ -132,3 +132,88 @@ fn an_init_checkpoint_runs_under_sim_eval_and_serve() {
     let reply = String::from_utf8_lossy(&reply[..n]);
     assert!(reply.contains("200"), "healthz answered `{reply}`");
 }
+
+/// `dualcot init --starvla-head` puts a starVLA checkpoint's head (made by starVLA's own code,
+/// `fixtures/goldens/starvla_dit`) into a dualcot checkpoint that acts like the reference: the
+/// loaded policy's head samples the golden's actions from the golden's a₀.
+#[test]
+fn a_starvla_head_loaded_by_init_gives_the_reference_actions() {
+    let golden = common::repo().join("fixtures/goldens/starvla_dit/interleaved");
+    let dir = tmp("init-starvla");
+    let o = dualcot()
+        .args(["init", "--preset", "tiny", "--schema", "sim", "--out"])
+        .arg(&dir)
+        .arg("--starvla-head")
+        .arg(golden.join("checkpoints/steps_0_model.safetensors"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let loaded = LoadedPolicy::load(&dir, tch::Device::Cpu).unwrap();
+    assert_eq!(loaded.inputs.action.dim, 5);
+    assert_eq!(loaded.inputs.state.as_ref().map(|s| s.dim), Some(6));
+    let io = models::checkpoint::read_safetensors(&golden.join("io.safetensors")).unwrap();
+    let head = loaded.policy.action_head();
+    let ctx = head.context(&io["h_vlm"], Some(&io["mask"])).unwrap();
+    let sample = policy::flow_matching::sample_actions_from(
+        head,
+        &ctx,
+        Some(&io["state"]),
+        &io["a0"],
+        loaded.policy.config.euler_steps,
+    )
+    .unwrap();
+    let d = (&sample - &io["sample"]).abs().max().double_value(&[]);
+    println!("dualcot init --starvla-head: sample max |Δ| = {d:.2e}");
+    assert!(d <= 1e-5, "the imported head's sample differs by {d}");
+    // and it acts end to end on the schema's cameras
+    let img = image::RgbImage::from_pixel(64, 64, image::Rgb([10, 20, 30]));
+    let chunk = loaded
+        .act(&[img.clone(), img], "go", Some(&[0.0; 6]))
+        .unwrap();
+    assert_eq!((chunk.len(), chunk[0].len()), (4, 5));
+
+    // a head for another VLM width is refused, naming both widths
+    let o = dualcot()
+        .args(["init", "--preset", "tiny", "--out"])
+        .arg(tmp("init-starvla-bad"))
+        .arg("--starvla-head")
+        .arg(common::repo().join("fixtures/goldens/starvla_dit/missing/checkpoints/x.safetensors"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("config.yaml"), "{err}");
+}
+
+/// A checkpoint written before the head followed the reference (no `dit.version`) is refused
+/// with what changed, by serving and evaluation alike, never run with another function.
+#[test]
+fn a_checkpoint_of_the_old_head_version_is_refused() {
+    let dir = tmp("init-old-head");
+    init(&dir, "sim", 0);
+    let path = dir.join("policy_config.json");
+    let mut config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    assert_eq!(config["policy"]["dit"]["version"], 2);
+    config["policy"]["dit"]
+        .as_object_mut()
+        .unwrap()
+        .remove("version");
+    std::fs::write(&path, serde_json::to_string(&config).unwrap()).unwrap();
+    let err = match LoadedPolicy::load(&dir, tch::Device::Cpu) {
+        Ok(_) => panic!("an old head version loaded"),
+        Err(e) => e.to_string(),
+    };
+    println!("{err}");
+    assert!(
+        err.contains("version 1") && err.contains("10000^(-i/127)") && err.contains("retrain"),
+        "{err}"
+    );
+    let o = dualcot()
+        .args(["serve", "--port", "1", "--checkpoint"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    assert!(String::from_utf8_lossy(&o.stderr).contains("version 1"));
+}

@@ -1,21 +1,28 @@
-//! The flow-matching action head: a DiT in the style of GR00T N1.5 and starVLA's "QwenGR00T".
+//! The flow-matching action head: the function of starVLA's `FlowmatchingActionHead` (the
+//! "QwenGR00T" head, GR00T N1.5's DiT), checked against that code's own outputs
+//! (`fixtures/goldens/starvla_dit`, `tests/starvla_parity.rs`).
 //!
 //! It predicts the velocity `v_θ(a_t, t | H_vlm, s)` of the straight path
 //! `a_t = t·A + (1 − t)·a_0` (t = 0 is noise `a_0 ~ N(0, I)`, t = 1 the action chunk `A`), whose
-//! target is `A − a_0` (see [`crate::flow_matching`]).
+//! target is `A − a_0` (see [`crate::flow_matching`]). t enters as the bucket `⌊1000·t⌋`.
 //!
 //! Token sequence: `[state token?] ++ [future tokens] ++ [action tokens]`, where an action token is
-//! `W3(swish(W2([W1(a_t); τ(t)]))) + pos` (GR00T's action encoder). Blocks interleave: even blocks
-//! cross-attend to the VLM features H_vlm, odd blocks self-attend. Each block is
-//! `x += attn(AdaLN(x, temb))`, `x += FF(LN(x))`, with `AdaLN(x) = LN(x)·(1 + scale) + shift`,
-//! `(scale, shift) = Linear(SiLU(temb))`. The output is `LN(x)·(1 + scale) + shift` with
-//! `(shift, scale) = proj_out_1(SiLU(temb))` (reverse order, as GR00T), then `proj_out_2`, and the
-//! last `horizon` tokens go through the action decoder MLP.
+//! `W3(swish(W2([W1(a_t); τ(t)]))) + pos` (GR00T's action encoder; τ is `[sin, cos]` with
+//! frequencies `10000^(−i/(w/2))`). With `interleave_self_attention` even blocks cross-attend to
+//! the VLM features H_vlm and odd blocks self-attend; without it every block cross-attends. Each
+//! block is `x += drop(attn(AdaLN(x, temb)))`, `x += FF(norm3(x))`, with
+//! `AdaLN(x) = LN(x)·(1 + scale) + shift`, `(scale, shift) = Linear(SiLU(temb))`, and temb the
+//! timestep MLP on diffusers' `Timesteps(256, flip_sin_to_cos, downscale_freq_shift = 1)`
+//! features (`[cos, sin]`, frequencies `10000^(−i/127)`). The output is `LN(x)·(1 + scale) + shift`
+//! with `(shift, scale) = proj_out_1(SiLU(temb))` (reverse order, as GR00T), then `proj_out_2`,
+//! and the last `horizon` tokens go through the action decoder MLP. Dropout (training only) sits
+//! where diffusers puts it: after each attention's output projection and after the GELU, and with
+//! `final_dropout` once more on the attention output and on the feed-forward's output.
 //!
 //! The cross-attention keys/values only depend on H_vlm, so [`ActionHead::context`] computes them
 //! once per chunk ([`DitContext`]) and every Euler step reuses them; the references recompute
-//! them at every step. Parameter names follow starVLA's checkpoint keys
-//! (`model.transformer_blocks.0.attn1.to_q`, `action_encoder.layer1`, `future_tokens`, ...).
+//! them at every step. Parameter names are starVLA's checkpoint keys without its `action_model.`
+//! prefix (`model.transformer_blocks.0.attn1.to_q`, `action_encoder.layer1`, `future_tokens`, ...).
 
 use crate::{PolicyError, Result};
 use models::nn::{attend, weight_init, Activation, LayerNorm, Linear};
@@ -24,6 +31,10 @@ use tch::{Device, Kind, Tensor};
 
 /// GR00T discretises t ∈ [0, 1] into this many buckets before embedding it.
 pub const TIME_BUCKETS: f64 = 1000.0;
+/// The version of the head's function that checkpoints record (`dit.version`). Version 1 (no
+/// field) used `10000^(−i/128)` timestep features, `[cos, sin]` for τ(t), an affine `norm3` and
+/// no dropout; its checkpoints are refused rather than silently computing something else.
+pub const HEAD_VERSION: u32 = 2;
 /// Width of the sinusoidal time features fed to the timestep MLP.
 const TIME_PROJ_DIM: i64 = 256;
 const ADA_NORM_EPS: f64 = 1e-5;
@@ -47,46 +58,49 @@ pub struct DitConfig {
     pub decoder_hidden: i64,
     /// Width of the DiT output projection (the action decoder's input).
     pub output_dim: i64,
+    /// Odd blocks self-attend (QwenGR00T's default); false: every block cross-attends to H_vlm
+    /// (the reference DiT's own default, "all-cross").
+    pub interleave_self_attention: bool,
+    /// `norm3`, the LayerNorm before each feed-forward, has weight and bias (the reference's
+    /// `norm_elementwise_affine`; QwenGR00T: false).
+    pub norm_elementwise_affine: bool,
+    /// Dropout probability in training, after each attention's output projection and after the
+    /// feed-forward's GELU (starVLA / GR00T N1.5: 0.2). Never at inference.
+    pub dropout: f64,
+    /// Dropout once more on each attention output and on each feed-forward output (diffusers'
+    /// `final_dropout`; starVLA / GR00T N1.5: true).
+    pub final_dropout: bool,
+    /// [`HEAD_VERSION`] of the code that wrote it.
+    pub version: u32,
 }
 
 impl DitConfig {
     pub const PRESETS: [&'static str; 4] = ["dit-b", "dit-l", "small", "tiny"];
 
-    /// `dit-b` (12 heads × 64), `dit-l` (32 heads × 48), both 16 blocks as starVLA; `tiny` for tests.
+    /// `dit-b` (12 heads × 64), `dit-l` (32 heads × 48), both 16 blocks as starVLA; `tiny` for
+    /// tests. All with QwenGR00T's defaults: interleaved, `norm3` without affine, dropout 0.2 with
+    /// final dropout.
     pub fn preset(name: &str) -> Result<Self> {
-        let big = |heads, head_dim| DitConfig {
-            layers: 16,
+        let sized = |layers, heads, head_dim, future_tokens, max_horizon, hidden| DitConfig {
+            layers,
             heads,
             head_dim,
-            future_tokens: 32,
-            max_horizon: 1024,
-            state_hidden: 1024,
-            decoder_hidden: 1024,
-            output_dim: 1024,
+            future_tokens,
+            max_horizon,
+            state_hidden: hidden,
+            decoder_hidden: hidden,
+            output_dim: hidden,
+            interleave_self_attention: true,
+            norm_elementwise_affine: false,
+            dropout: 0.2,
+            final_dropout: true,
+            version: HEAD_VERSION,
         };
         match name {
-            "dit-b" => Ok(big(12, 64)),
-            "dit-l" => Ok(big(32, 48)),
-            "small" => Ok(DitConfig {
-                layers: 4,
-                heads: 4,
-                head_dim: 32,
-                future_tokens: 8,
-                max_horizon: 32,
-                state_hidden: 128,
-                decoder_hidden: 128,
-                output_dim: 128,
-            }),
-            "tiny" => Ok(DitConfig {
-                layers: 2,
-                heads: 2,
-                head_dim: 16,
-                future_tokens: 4,
-                max_horizon: 32,
-                state_hidden: 32,
-                decoder_hidden: 32,
-                output_dim: 32,
-            }),
+            "dit-b" => Ok(sized(16, 12, 64, 32, 1024, 1024)),
+            "dit-l" => Ok(sized(16, 32, 48, 32, 1024, 1024)),
+            "small" => Ok(sized(4, 4, 32, 8, 32, 128)),
+            "tiny" => Ok(sized(2, 2, 16, 4, 32, 32)),
             other => Err(PolicyError::config(
                 "preset",
                 format!(
@@ -126,7 +140,22 @@ impl DitConfig {
                 format!("must be zero or more, got {}", self.future_tokens),
             ));
         }
-        // The action encoder's sinusoidal time code has `width` channels: half cos, half sin.
+        if self.version != HEAD_VERSION {
+            return Err(PolicyError::config(
+                "version",
+                format!(
+                    "action head version {} is not this build's {HEAD_VERSION}",
+                    self.version
+                ),
+            ));
+        }
+        if !(0.0..1.0).contains(&self.dropout) {
+            return Err(PolicyError::config(
+                "dropout",
+                format!("must be in [0, 1), got {}", self.dropout),
+            ));
+        }
+        // The action encoder's sinusoidal time code has `width` channels: half sin, half cos.
         if self.width() % 2 != 0 {
             return Err(PolicyError::config(
                 "head_dim",
@@ -138,18 +167,112 @@ impl DitConfig {
         }
         Ok(())
     }
+
+    /// Refuses a checkpoint's `dit` config (JSON) written by another head version, with what
+    /// changed, before it is parsed: a version-1 head would load and compute another function.
+    pub fn check_version(dit: &serde_json::Value) -> Result<()> {
+        match dit.get("version").and_then(serde_json::Value::as_u64) {
+            Some(v) if v == HEAD_VERSION as u64 => Ok(()),
+            found => Err(PolicyError::config(
+                "dit.version",
+                format!(
+                    "this checkpoint's action head is version {} and this build computes version \
+                     {HEAD_VERSION}: version 2 follows starVLA's FlowmatchingActionHead (timestep \
+                     features 10000^(-i/127), τ(t) as [sin, cos], norm3 without affine by default, \
+                     dropout 0.2), so the old weights would give other actions; retrain the \
+                     checkpoint, or use the dualcot release that wrote it",
+                    found.map_or("1 (from before versions were recorded)".to_string(), |v| v
+                        .to_string())
+                ),
+            )),
+        }
+    }
 }
 
-/// `[cos(x·f_i), sin(x·f_i)]` with `f_i = exp(−ln(10000)·i/half)`, `i < half = width/2`, for a
-/// float tensor `x` of any shape; returns `[.., width]` in f32.
-pub fn sinusoidal(x: &Tensor, width: i64) -> Result<Tensor> {
-    let half = width / 2;
-    let device = x.device();
-    let freqs = Tensor::f_arange(half, (Kind::Float, device))?
-        .f_mul_scalar(-(10000f64).ln() / half as f64)?
+/// diffusers' `Timesteps(256, flip_sin_to_cos = True, downscale_freq_shift = 1)` of the time
+/// buckets `[N]`: `[cos(b·f_i), sin(b·f_i)]`, `f_i = exp(−ln(10000)·i/127)`, in the reference's
+/// order of f32 operations; `[N, 256]`.
+fn timestep_features(bucket: &Tensor) -> Result<Tensor> {
+    let half = TIME_PROJ_DIM / 2;
+    let freqs = Tensor::f_arange(half, (Kind::Float, bucket.device()))?
+        .f_mul_scalar(-(10000f64).ln())?
+        .f_div_scalar((half - 1) as f64)?
         .f_exp()?;
-    let args = x.f_to_kind(Kind::Float)?.f_unsqueeze(-1)?.f_mul(&freqs)?;
+    let args = bucket.f_unsqueeze(-1)?.f_mul(&freqs)?;
     Ok(Tensor::f_cat(&[args.f_cos()?, args.f_sin()?], -1)?)
+}
+
+/// GR00T's `SinusoidalPositionalEncoding(width)` of the time buckets `[N]` (the action encoder's
+/// τ(t)): `[sin(b·f_i), cos(b·f_i)]`, `f_i = exp(−i·ln(10000)/half)`, `half = width/2`, with
+/// ln(10000) taken in f32 as the reference does; `[N, width]`.
+fn action_time_code(bucket: &Tensor, width: i64) -> Result<Tensor> {
+    let half = width / 2;
+    let device = bucket.device();
+    let step = Tensor::f_from_slice(&[10000f32])?
+        .f_to_device(device)?
+        .f_log()?
+        .f_div_scalar(half as f64)?;
+    let freqs = Tensor::f_arange(half, (Kind::Float, device))?
+        .f_neg()?
+        .f_mul(&step)?
+        .f_exp()?;
+    let args = bucket.f_unsqueeze(-1)?.f_mul(&freqs)?;
+    Ok(Tensor::f_cat(&[args.f_sin()?, args.f_cos()?], -1)?)
+}
+
+/// The keep masks of one training forward's dropout, drawn up front (with the flow-matching
+/// noise, [`crate::flow_matching::FlowDraws`]) so that micro-batches computed on several threads
+/// get what a sequential run draws. Kept entries are scaled by `1/(1 − p)`, as `nn.Dropout`.
+#[derive(Debug)]
+pub struct DropoutMasks {
+    p: f64,
+    rows: i64,
+    len: i64,
+    blocks: Vec<BlockMasks>,
+}
+
+/// One block's boolean keep masks, `[N, L, w]` (the feed-forward's hidden one `[N, L, 4w]`).
+#[derive(Debug)]
+struct BlockMasks {
+    /// diffusers' `attn1.to_out[1]`.
+    attn_out: Tensor,
+    /// The block's `final_dropout` on the attention output.
+    attn_final: Option<Tensor>,
+    /// `ff.net[1]`, after the GELU.
+    ff_hidden: Tensor,
+    /// `ff.net[3]`, with `final_dropout`.
+    ff_final: Option<Tensor>,
+}
+
+impl DropoutMasks {
+    /// The fraction of entries kept, over all masks (about `1 − p`).
+    pub fn kept_fraction(&self) -> Result<f64> {
+        let (mut kept, mut total) = (0.0, 0.0);
+        for b in &self.blocks {
+            let masks = [
+                Some(&b.attn_out),
+                b.attn_final.as_ref(),
+                Some(&b.ff_hidden),
+                b.ff_final.as_ref(),
+            ];
+            for m in masks.into_iter().flatten() {
+                kept += m.f_sum(Kind::Float)?.f_double_value(&[])?;
+                total += m.numel() as f64;
+            }
+        }
+        Ok(kept / total.max(1.0))
+    }
+
+    fn apply(&self, x: &Tensor, keep: &Tensor) -> Result<Tensor> {
+        Ok(x.f_mul(keep)?.f_mul_scalar(1.0 / (1.0 - self.p))?)
+    }
+
+    fn apply_opt(&self, x: Tensor, keep: &Option<Tensor>) -> Result<Tensor> {
+        match keep {
+            Some(k) => self.apply(&x, k),
+            None => Ok(x),
+        }
+    }
 }
 
 /// `nn.Linear` with PyTorch's default init, `U(±1/√fan_in)` for weight and bias, which the
@@ -324,7 +447,8 @@ struct Block {
     /// AdaLayerNorm's `linear` (w → 2w: scale, shift).
     norm1: Linear,
     attn1: Attention,
-    norm3: LayerNorm,
+    /// With weight and bias when `norm_elementwise_affine`, else a plain LayerNorm.
+    norm3: Option<LayerNorm>,
     ff_in: Linear,
     ff_out: Linear,
     /// Index among the cross-attending blocks, `None` for a self-attending block.
@@ -339,7 +463,11 @@ impl Block {
         Ok(Self {
             norm1: linear(&p / "norm1" / "linear", w, 2 * w)?,
             attn1: Attention::new(&p / "attn1", w, kv_dim, cfg.heads, cfg.head_dim)?,
-            norm3: LayerNorm::new(&p / "norm3", w, FF_NORM_EPS)?,
+            norm3: if cfg.norm_elementwise_affine {
+                Some(LayerNorm::new(&p / "norm3", w, FF_NORM_EPS)?)
+            } else {
+                None
+            },
             ff_in: linear(&p / "ff" / "net" / "0" / "proj", w, 4 * w)?,
             ff_out: linear(&p / "ff" / "net" / "2", 4 * w, w)?,
             cross,
@@ -353,7 +481,13 @@ impl Block {
         Modulation::new(&emb[0], &emb[1])
     }
 
-    fn forward(&self, x: &Tensor, ada: &Modulation, keys: &Keys) -> Result<Tensor> {
+    fn forward(
+        &self,
+        x: &Tensor,
+        ada: &Modulation,
+        keys: &Keys,
+        drop: Option<(&DropoutMasks, &BlockMasks)>,
+    ) -> Result<Tensor> {
         let h = ada.apply(&plain_norm(x, self.width, ADA_NORM_EPS)?)?;
         let attn = match (self.cross, keys) {
             (None, _) => {
@@ -369,10 +503,23 @@ impl Block {
                 self.attn1.forward(&h, &k, &v, *mask)?
             }
         };
+        let attn = match drop {
+            Some((d, m)) => d.apply_opt(d.apply(&attn, &m.attn_out)?, &m.attn_final)?,
+            None => attn,
+        };
         let x = x.f_add(&attn)?;
-        let ff = self.ff_out.forward(
-            &Activation::GeluTanh.forward(&self.ff_in.forward(&self.norm3.forward(&x)?)?)?,
-        )?;
+        let normed = match &self.norm3 {
+            Some(n) => n.forward(&x)?,
+            None => plain_norm(&x, self.width, FF_NORM_EPS)?,
+        };
+        let hidden = Activation::GeluTanh.forward(&self.ff_in.forward(&normed)?)?;
+        let ff = match drop {
+            Some((d, m)) => {
+                let hidden = d.apply(&hidden, &m.ff_hidden)?;
+                d.apply_opt(self.ff_out.forward(&hidden)?, &m.ff_final)?
+            }
+            None => self.ff_out.forward(&hidden)?,
+        };
         Ok(x.f_add(&ff)?)
     }
 }
@@ -483,7 +630,7 @@ impl ActionHead {
         let mut blocks = Vec::with_capacity(cfg.layers as usize);
         let mut n_cross = 0;
         for i in 0..cfg.layers {
-            let cross = (i % 2 == 0).then(|| {
+            let cross = (!cfg.interleave_self_attention || i % 2 == 0).then(|| {
                 n_cross += 1;
                 n_cross - 1
             });
@@ -638,7 +785,60 @@ impl ActionHead {
         state: Option<&Tensor>,
     ) -> Result<Tensor> {
         self.check_context(ctx)?;
-        self.forward(ctx.batch, noisy, t, state, Keys::Cached(ctx))
+        self.forward(ctx.batch, noisy, t, state, Keys::Cached(ctx), None)
+    }
+
+    /// [`Self::velocity`] in training: dropout with the given masks ([`Self::draw_dropout`] for
+    /// this batch and horizon), none when `dropout` is `None` (a head with p = 0).
+    pub fn velocity_train(
+        &self,
+        ctx: &DitContext,
+        noisy: &Tensor,
+        t: &Tensor,
+        state: Option<&Tensor>,
+        dropout: Option<&DropoutMasks>,
+    ) -> Result<Tensor> {
+        self.check_context(ctx)?;
+        self.forward(ctx.batch, noisy, t, state, Keys::Cached(ctx), dropout)
+    }
+
+    /// The sequence length of the DiT for chunks of `horizon`: state token, future tokens,
+    /// action tokens.
+    fn sequence_len(&self, horizon: i64) -> i64 {
+        self.state_dim.map_or(0, |_| 1) + self.cfg.future_tokens + horizon
+    }
+
+    /// Keep masks of one training forward of `rows` chunks of `horizon`, drawn from libtorch's
+    /// generator on the head's device; `None` when the head has no dropout.
+    pub fn draw_dropout(&self, rows: i64, horizon: i64) -> Result<Option<DropoutMasks>> {
+        let p = self.cfg.dropout;
+        if p == 0.0 {
+            return Ok(None);
+        }
+        let (w, len) = (self.cfg.width(), self.sequence_len(horizon));
+        let opts = (Kind::Float, self.device());
+        let keep = |width: i64| -> Result<Tensor> {
+            Ok(Tensor::f_rand([rows, len, width], opts)?.f_ge(p)?)
+        };
+        let final_keep = |width: i64| -> Result<Option<Tensor>> {
+            self.cfg.final_dropout.then(|| keep(width)).transpose()
+        };
+        let blocks = (0..self.blocks.len())
+            .map(|_| {
+                Ok(BlockMasks {
+                    attn_out: keep(w)?,
+                    attn_final: final_keep(w)?,
+                    ff_hidden: keep(4 * w)?,
+                    ff_final: final_keep(w)?,
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(Some(DropoutMasks {
+            p,
+            rows,
+            len,
+            blocks,
+        }))
     }
 
     fn check_context(&self, ctx: &DitContext) -> Result<()> {
@@ -666,7 +866,7 @@ impl ActionHead {
             h_vlm: &h,
             mask: mask.as_ref(),
         };
-        self.forward(batch, noisy, t, state, keys)
+        self.forward(batch, noisy, t, state, keys, None)
     }
 
     /// Validates `noisy`, `t` and `state` against the head and a context of `batch` samples.
@@ -750,22 +950,36 @@ impl ActionHead {
         t: &Tensor,
         state: Option<&Tensor>,
         keys: Keys,
+        dropout: Option<&DropoutMasks>,
     ) -> Result<Tensor> {
         let (noisy, t, state) = self.check_inputs(batch, noisy, t, state)?;
-        let time = self.time_terms(&t)?;
-        let chunk = self.chunk_terms(batch, noisy.size()[1], state.as_ref())?;
-        self.forward_terms(&noisy, &time, &chunk, &keys)
+        let horizon = noisy.size()[1];
+        if let Some(d) = dropout {
+            let len = self.sequence_len(horizon);
+            if (d.rows, d.len, d.blocks.len()) != (batch, len, self.blocks.len()) {
+                return Err(PolicyError::input(format!(
+                    "dropout masks for {} rows × {} tokens × {} blocks; this forward has {batch} × {len} × {}",
+                    d.rows,
+                    d.len,
+                    d.blocks.len(),
+                    self.blocks.len()
+                )));
+            }
+        }
+        // GR00T embeds the bucket index (t·1000).long(), not t itself.
+        let bucket = t.f_mul_scalar(TIME_BUCKETS)?.f_floor()?;
+        let time = self.time_terms(&bucket)?;
+        let chunk = self.chunk_terms(batch, horizon, state.as_ref())?;
+        self.forward_terms(&noisy, &time, &chunk, &keys, dropout)
     }
 
-    /// The time-only terms for times `t: [N]` in [0, 1] (f32).
-    fn time_terms(&self, t: &Tensor) -> Result<TimeTerms> {
+    /// The time-only terms for the time buckets `[N]` (f32 integers in 0..=1000).
+    fn time_terms(&self, bucket: &Tensor) -> Result<TimeTerms> {
         let w = self.cfg.width();
-        // GR00T embeds the bucket index floor(t·1000), not t itself.
-        let bucket = t.f_mul_scalar(TIME_BUCKETS)?.f_floor()?;
         let temb = self.time_linear_2.forward(
             &self
                 .time_linear_1
-                .forward(&sinusoidal(&bucket, TIME_PROJ_DIM)?.f_to_kind(self.kind())?)?
+                .forward(&timestep_features(bucket)?.f_to_kind(self.kind())?)?
                 .f_silu()?,
         )?;
         // Every consumer of temb (AdaLN, output modulation) takes SiLU(temb).
@@ -778,7 +992,7 @@ impl ActionHead {
         // the output layer's projection gives (shift, scale): the reverse of AdaLN's order
         let out = self.proj_out_1.forward(&temb_act)?.f_chunk(2, 1)?;
         Ok(TimeTerms {
-            tau: sinusoidal(&bucket, w)?.f_to_kind(self.kind())?,
+            tau: action_time_code(bucket, w)?.f_to_kind(self.kind())?,
             blocks,
             out: Modulation::new(&out[1], &out[0])?,
         })
@@ -818,6 +1032,7 @@ impl ActionHead {
         time: &TimeTerms,
         chunk: &ChunkTerms,
         keys: &Keys,
+        dropout: Option<&DropoutMasks>,
     ) -> Result<Tensor> {
         let w = self.cfg.width();
         let (batch, horizon) = (noisy.size()[0], noisy.size()[1]);
@@ -837,8 +1052,8 @@ impl ActionHead {
             Some(p) => Tensor::f_cat(&[p, &actions], 1)?,
             None => actions,
         };
-        for (block, ada) in self.blocks.iter().zip(&time.blocks) {
-            x = block.forward(&x, ada, keys)?;
+        for (i, (block, ada)) in self.blocks.iter().zip(&time.blocks).enumerate() {
+            x = block.forward(&x, ada, keys, dropout.map(|d| (d, &d.blocks[i])))?;
         }
         let x = time.out.apply(&plain_norm(&x, w, OUT_NORM_EPS)?)?;
         let len = x.size()[1];
@@ -853,7 +1068,8 @@ impl ActionHead {
 
     /// Validates a sampling run of `steps` Euler steps of `batch = ctx.batch()` chunks of
     /// `horizon` once, and computes what does not change from step to step: the time terms of
-    /// all steps `t_k = k/K` in one batch, the state/future prefix, the position embedding.
+    /// all steps `t_k = k/K` in one batch (buckets `int(k/K·1000)` in f64, as the reference's
+    /// Python floats), the state/future prefix, the position embedding.
     pub fn euler_plan(
         &self,
         ctx: &DitContext,
@@ -874,13 +1090,16 @@ impl ActionHead {
         )?;
         let zero = Tensor::f_zeros([batch], (Kind::Float, self.device()))?;
         let (_, _, state) = self.check_inputs(batch, &probe, &zero, state)?;
-        // sample k·B + i is step k of chunk i, at the f32 time k/K (as `Tensor::full` stores it)
-        let times: Vec<f32> = (0..steps)
-            .flat_map(|k| std::iter::repeat_n((k as f64 / steps as f64) as f32, batch as usize))
+        // sample k·B + i is step k of chunk i
+        let buckets: Vec<f32> = (0..steps)
+            .flat_map(|k| {
+                let bucket = (k as f64 / steps as f64 * TIME_BUCKETS).trunc() as f32;
+                std::iter::repeat_n(bucket, batch as usize)
+            })
             .collect();
-        let t = Tensor::f_from_slice(&times)?.f_to_device(self.device())?;
+        let bucket = Tensor::f_from_slice(&buckets)?.f_to_device(self.device())?;
         Ok(EulerPlan {
-            time: self.time_terms(&t)?,
+            time: self.time_terms(&bucket)?,
             chunk: self.chunk_terms(batch, horizon, state.as_ref())?,
             batch,
             horizon,
@@ -915,6 +1134,6 @@ impl ActionHead {
         }
         let time = plan.time.rows(step * plan.batch, plan.batch)?;
         let noisy = noisy.f_to_kind(self.kind())?;
-        self.forward_terms(&noisy, &time, &plan.chunk, &Keys::Cached(ctx))
+        self.forward_terms(&noisy, &time, &plan.chunk, &Keys::Cached(ctx), None)
     }
 }

@@ -60,6 +60,9 @@ pub struct PolicyConfig {
     pub lambda_vis: f64,
     pub lambda_lin: f64,
     pub lambda_act: f64,
+    /// Images per observation (the cameras the policy was trained on); an observation with
+    /// another count is an error, never silently encoded.
+    pub cameras: i64,
     pub action_dim: i64,
     pub state_dim: Option<i64>,
     /// Action chunk length H.
@@ -74,7 +77,7 @@ pub struct PolicyConfig {
 
 impl PolicyConfig {
     /// The paper's LIBERO setting on a given DiT preset: both streams, M = 16, N = 4, weights
-    /// 0.1 / 0.1 / 1.0, 7-D actions, 8-D state, chunk 7, 4 Euler steps.
+    /// 0.1 / 0.1 / 1.0, two cameras, 7-D actions, 8-D state, chunk 7, 4 Euler steps.
     pub fn libero(dit: DitConfig, teacher: (i64, i64), aux_dim: i64) -> Self {
         Self {
             cot: CotMode::Both,
@@ -87,6 +90,7 @@ impl PolicyConfig {
             lambda_vis: 0.1,
             lambda_lin: 0.1,
             lambda_act: 1.0,
+            cameras: 2,
             action_dim: 7,
             state_dim: Some(8),
             horizon: 7,
@@ -130,6 +134,12 @@ impl PolicyConfig {
                     format!("must be positive, got {v}"),
                 ));
             }
+        }
+        if self.cameras < 0 {
+            return Err(PolicyError::config(
+                "cameras",
+                format!("must be zero or more, got {}", self.cameras),
+            ));
         }
         if self.horizon > self.dit.max_horizon {
             return Err(PolicyError::config(

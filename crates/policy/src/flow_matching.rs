@@ -7,10 +7,11 @@
 //! - Sampling: K Euler steps from `a_0`: `a ← a + v_θ(a, t_k)/K`, `t_k = k/K`.
 //!
 //! All randomness comes from libtorch's generator, so `tch::manual_seed` makes it reproducible.
-//! Training can draw it up front ([`FlowDraws`]) so that micro-batches computed on several
-//! threads at once still get the numbers a sequential run would have drawn.
+//! Training can draw it up front ([`FlowDraws`]: noise, times and the head's dropout masks) so
+//! that micro-batches computed on several threads at once still get the numbers a sequential
+//! run would have drawn.
 
-use crate::action_head::{ActionHead, DitContext};
+use crate::action_head::{ActionHead, DitContext, DropoutMasks};
 use crate::{PolicyError, Result};
 use tch::{Device, Kind, Tensor};
 
@@ -34,35 +35,32 @@ pub fn sample_time(batch: i64, device: Device) -> Result<Tensor> {
         .f_clamp(0.0, 1.0)?)
 }
 
-/// The random numbers of one flow-matching loss: noise a_0 `[B·r, H, A]` and times t `[B·r]`
-/// for a batch of B chunks with r noise repeats.
+/// The random numbers of one flow-matching loss: noise a_0 `[B·r, H, A]`, times t `[B·r]` and
+/// the head's dropout masks (`None` without dropout) for a batch of B chunks with r noise repeats.
 #[derive(Debug)]
 pub struct FlowDraws {
     pub noise: Tensor,
     pub t: Tensor,
+    pub dropout: Option<DropoutMasks>,
 }
 
 impl FlowDraws {
-    /// Draws from libtorch's generator on `device`: the noise first, then the times, the order
-    /// [`flow_matching_loss`] has always drawn them in.
-    pub fn draw(
-        batch: i64,
-        horizon: i64,
-        action_dim: i64,
-        repeats: i64,
-        device: Device,
-    ) -> Result<Self> {
+    /// Draws from libtorch's generator on the head's device: the noise first, then the times,
+    /// then the dropout masks.
+    pub fn draw(head: &ActionHead, batch: i64, horizon: i64, repeats: i64) -> Result<Self> {
         if repeats < 1 {
             return Err(PolicyError::input(format!(
                 "noise repeats must be at least 1, got {repeats}"
             )));
         }
+        let device = head.device();
         let noise = Tensor::f_randn(
-            [batch * repeats, horizon, action_dim],
+            [batch * repeats, horizon, head.action_dim()],
             (Kind::Float, device),
         )?;
         let t = sample_time(batch * repeats, device)?;
-        Ok(Self { noise, t })
+        let dropout = head.draw_dropout(batch * repeats, horizon)?;
+        Ok(Self { noise, t, dropout })
     }
 }
 
@@ -83,7 +81,7 @@ pub fn flow_matching_loss(
 ) -> Result<Tensor> {
     check_inputs(head, ctx, actions, action_mask, repeats)?;
     let s = actions.size();
-    let draws = FlowDraws::draw(s[0], s[1], s[2], repeats, head.device())?;
+    let draws = FlowDraws::draw(head, s[0], s[1], repeats)?;
     flow_matching_loss_drawn(head, ctx, actions, action_mask, state, repeats, &draws)
 }
 
@@ -146,7 +144,7 @@ pub fn flow_matching_loss_drawn(
     let target = actions.f_sub(&noise)?;
 
     let pred = head
-        .velocity(ctx, &noisy, &t, state.as_ref())?
+        .velocity_train(ctx, &noisy, &t, state.as_ref(), draws.dropout.as_ref())?
         .f_to_kind(Kind::Float)?;
     let err = pred
         .f_sub(&target)?
@@ -243,11 +241,30 @@ pub fn sample_actions(
             "Euler needs at least 1 step, got {steps}"
         )));
     }
-    let _guard = tch::no_grad_guard();
     let (batch, device) = (ctx.batch(), head.device());
-    let plan = head.euler_plan(ctx, state, horizon, steps)?;
-    let a0 = Tensor::f_randn([batch, horizon, head.action_dim()], (Kind::Float, device))?
-        .f_to_kind(head.kind())?;
+    let a0 = Tensor::f_randn([batch, horizon, head.action_dim()], (Kind::Float, device))?;
+    sample_actions_from(head, ctx, state, &a0, steps)
+}
+
+/// [`sample_actions`] from the given initial noise `a0: [B, horizon, action_dim]`.
+pub fn sample_actions_from(
+    head: &ActionHead,
+    ctx: &DitContext,
+    state: Option<&Tensor>,
+    a0: &Tensor,
+    steps: i64,
+) -> Result<Tensor> {
+    let _guard = tch::no_grad_guard();
+    let s = a0.size();
+    if s.len() != 3 || s[0] != ctx.batch() || s[2] != head.action_dim() {
+        return Err(PolicyError::input(format!(
+            "initial noise has shape {s:?}, expected [{}, horizon, {}]",
+            ctx.batch(),
+            head.action_dim()
+        )));
+    }
+    let plan = head.euler_plan(ctx, state, s[1], steps)?;
+    let a0 = a0.f_to_device(head.device())?.f_to_kind(head.kind())?;
     let mut step = 0;
     euler(&a0, steps, |a, _t| {
         let v = head.planned_velocity(ctx, &plan, a, step);

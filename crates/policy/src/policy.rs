@@ -207,6 +207,7 @@ impl DualCotPolicy {
 
     /// The one VLM forward of a batch of observations.
     pub fn encode(&self, obs: &[Observation]) -> Result<Encoded> {
+        self.check_cameras(obs)?;
         let (m, n) = self.config.query_counts();
         let layouts = obs.iter().map(|o| self.layout_of(o, m, n)).collect();
         let sequence = collate(layouts, self.tokens.placeholder, self.device)?;
@@ -241,6 +242,20 @@ impl DualCotPolicy {
             h_lin,
             sequence,
         })
+    }
+
+    /// Every observation carries one image per trained camera: a different count would still
+    /// encode (the sequence just gets more or fewer image tokens) and act on inputs the policy
+    /// never saw.
+    fn check_cameras(&self, obs: &[Observation]) -> Result<()> {
+        let want = self.config.cameras;
+        match obs.iter().position(|o| o.images.len() as i64 != want) {
+            None => Ok(()),
+            Some(i) => Err(PolicyError::input(format!(
+                "observation {i} has {} image(s); the policy was trained on {want} camera(s)",
+                obs[i].images.len()
+            ))),
+        }
     }
 
     /// Replaces the embeddings of the query slots by Q_vis then Q_lin, for every row.
@@ -331,13 +346,7 @@ impl DualCotPolicy {
                 "target actions have shape {s:?}, expected [batch, horizon, action_dim]"
             )));
         }
-        FlowDraws::draw(
-            s[0],
-            s[1],
-            s[2],
-            self.config.repeated_diffusion_steps,
-            self.device,
-        )
+        FlowDraws::draw(&self.head, s[0], s[1], self.config.repeated_diffusion_steps)
     }
 
     /// As [`Self::loss`], with the randomness drawn beforehand ([`Self::flow_draws`]): what lets
@@ -506,6 +515,7 @@ impl DualCotPolicy {
     /// prompt and generated tokens `[1, S + cot_tokens, d]` and the generated ids.
     pub fn generate_cot(&self, obs: &Observation, cot_tokens: usize) -> Result<(Tensor, Vec<i64>)> {
         let _guard = tch::no_grad_guard();
+        self.check_cameras(std::slice::from_ref(obs))?;
         let plain = self.layout_of(obs, 0, 0);
         let sequence = collate(vec![plain], self.tokens.placeholder, self.device)?;
         let (vision_pixels, grids) = self.pixels(std::slice::from_ref(obs))?;

@@ -445,7 +445,11 @@ fn loss_ignores_masked_steps() {
 fn gradients_reach_every_parameter() {
     let _rng = rng_lock();
     tch::manual_seed(6);
-    let cfg = tiny(4);
+    // with the optional norm3 affine, so that it is covered too (dropout on, as in training)
+    let cfg = DitConfig {
+        norm_elementwise_affine: true,
+        ..tiny(4)
+    };
     let (b, s, d_vlm, h, a, sd) = (3, 7, 24, 6, 7, 5);
     let (vs, head) = build(&cfg, d_vlm, a, Some(sd));
     let h_vlm = Tensor::randn([b, s, d_vlm], F32);
@@ -529,7 +533,11 @@ fn tiny_head_overfits() {
     let _rng = rng_lock();
     let start = Instant::now();
     tch::manual_seed(7);
-    let cfg = tiny(2);
+    // no dropout: overfitting one batch measures capacity, not regularisation
+    let cfg = DitConfig {
+        dropout: 0.0,
+        ..tiny(2)
+    };
     let (b, s, d_vlm, h, a, sd) = (4, 10, 24, 8, 7, 5);
     let (vs, head) = build(&cfg, d_vlm, a, Some(sd));
     let h_vlm = Tensor::randn([b, s, d_vlm], F32);
@@ -722,4 +730,74 @@ fn follows_the_varstore_kind() {
     assert!(err < 0.05 * scale.max(1.0), "bf16 velocity off by {err}");
     let sampled = sample_actions(&head, &ctx, None, h, 4).unwrap();
     assert_eq!(sampled.kind(), Kind::BFloat16);
+}
+
+/// Training dropout (the reference's p = 0.2 with final dropout, the presets' default): the
+/// drawn keep masks keep about 1 − p, a forward with them differs from eval mode and is
+/// reproducible from the seed, masks of another shape are refused, a head with p = 0 draws none.
+#[test]
+fn dropout_masks_are_drawn_for_training_only() {
+    let _rng = rng_lock();
+    tch::manual_seed(5);
+    let cfg = tiny(2);
+    assert_eq!((cfg.dropout, cfg.final_dropout), (0.2, true));
+    let (b, s, d_vlm, h, a, sd) = (3, 6, 24, 8, 7, 5);
+    let (_vs, head) = build(&cfg, d_vlm, a, Some(sd));
+    let h_vlm = Tensor::randn([b, s, d_vlm], F32);
+    let ctx = head.context(&h_vlm, None).unwrap();
+    let noisy = Tensor::randn([b, h, a], F32);
+    let t = Tensor::rand([b], F32);
+    let state = Tensor::randn([b, sd], F32);
+
+    tch::manual_seed(9);
+    let masks = head
+        .draw_dropout(b, h)
+        .unwrap()
+        .expect("p = 0.2 draws masks");
+    let kept = masks.kept_fraction().unwrap();
+    println!("dropout p = 0.2: kept {kept:.4} of the entries");
+    assert!((kept - 0.8).abs() < 0.01, "kept {kept}");
+    let train = head
+        .velocity_train(&ctx, &noisy, &t, Some(&state), Some(&masks))
+        .unwrap();
+    tch::manual_seed(9);
+    let again = head.draw_dropout(b, h).unwrap().unwrap();
+    let same = head
+        .velocity_train(&ctx, &noisy, &t, Some(&state), Some(&again))
+        .unwrap();
+    assert!(train.equal(&same), "same seed, same masks, same velocity");
+    let eval = head.velocity(&ctx, &noisy, &t, Some(&state)).unwrap();
+    assert!(
+        max_abs_diff(&train, &eval) > 1e-3,
+        "dropout changed nothing"
+    );
+    let unmasked = head
+        .velocity_train(&ctx, &noisy, &t, Some(&state), None)
+        .unwrap();
+    assert!(unmasked.equal(&eval));
+
+    let short = head.draw_dropout(b, h - 2).unwrap().unwrap();
+    expect_err(
+        head.velocity_train(&ctx, &noisy, &t, Some(&state), Some(&short)),
+        &["dropout masks"],
+    );
+    let plain = DitConfig {
+        dropout: 0.0,
+        ..tiny(2)
+    };
+    let (_vs, head) = build(&plain, d_vlm, a, Some(sd));
+    assert!(head.draw_dropout(b, h).unwrap().is_none());
+    expect_err(
+        ActionHead::new(
+            nn::VarStore::new(CPU).root(),
+            &DitConfig {
+                dropout: 1.0,
+                ..tiny(2)
+            },
+            d_vlm,
+            a,
+            None,
+        ),
+        &["dropout", "[0, 1)"],
+    );
 }

@@ -41,6 +41,7 @@ fn config(cot: CotMode) -> PolicyConfig {
     cfg.visual_cot_heads = 2;
     cfg.horizon = HORIZON;
     cfg.state_dim = Some(STATE_DIM);
+    cfg.cameras = 1;
     cfg
 }
 
@@ -371,6 +372,8 @@ fn tiny_policy_overfits_one_batch() {
     // several noise/time draws per batch (starVLA's "repeated diffusion steps") steady the
     // flow-matching estimate
     cfg.repeated_diffusion_steps = 8;
+    // no DiT dropout: overfitting one batch measures capacity, not regularisation
+    cfg.dit.dropout = 0.0;
     tch::manual_seed(3);
     let policy = DualCotPolicy::new(&vlm_cfg, tokens, cfg, Device::Cpu).unwrap();
     policy.load_vlm(&dir).unwrap();
@@ -486,6 +489,16 @@ fn inference_paths_run() {
     let mut obs = two_samples().obs;
     obs[0].state = None;
     assert!(policy.predict(&obs).is_err());
+    // a second camera for a policy trained on one is refused, not encoded
+    let mut obs = two_samples().obs;
+    obs[1].images.push(scene(9).0);
+    let err = policy.predict(&obs).unwrap_err().to_string();
+    assert!(
+        err.contains("observation 1 has 2 image(s); the policy was trained on 1 camera(s)"),
+        "{err}"
+    );
+    let err = policy.predict_ar_cot(&obs[1], 2).unwrap_err().to_string();
+    assert!(err.contains("trained on 1 camera(s)"), "{err}");
 }
 
 /// The two inference stages `bench latency` times on their own compose to exactly what

@@ -57,10 +57,24 @@ impl ObservationSchema {
         }
     }
 
-    /// Validates an openpi-style flat observation map.
+    /// Validates an openpi-style flat observation map. Extra keys are ignored as openpi does,
+    /// except images: an HxWx3 uint8 array under a key the schema does not name is a camera the
+    /// policy was not trained on, and an error that names it.
     pub fn parse_openpi(&self, obs: &Value) -> Result<Observation, String> {
-        if !matches!(obs, Value::Map(_)) {
+        let Value::Map(entries) = obs else {
             return Err(format!("observation must be a map, got {}", obs.kind()));
+        };
+        if let Some((key, _)) = entries.iter().find(|(k, v)| {
+            is_image(v)
+                && k.key_str()
+                    .is_some_and(|k| !self.image_keys.iter().any(|i| i == k))
+        }) {
+            return Err(format!(
+                "unexpected image `{}`: the policy takes {} image(s): {}",
+                key.key_str().unwrap_or("?"),
+                self.image_keys.len(),
+                self.image_keys.join(", ")
+            ));
         }
         let mut images = Vec::with_capacity(self.image_keys.len());
         for key in &self.image_keys {
@@ -144,6 +158,14 @@ impl ObservationSchema {
         };
         if views.is_empty() {
             return Err(format!("`{key}.image` is an empty list"));
+        }
+        if views.len() != self.image_keys.len() {
+            return Err(format!(
+                "`{key}.image` has {} view(s); the policy takes {} ({}, in this order)",
+                views.len(),
+                self.image_keys.len(),
+                self.image_keys.join(", ")
+            ));
         }
         let mut images = Vec::with_capacity(views.len());
         for (i, v) in views.into_iter().enumerate() {
@@ -244,6 +266,11 @@ impl ObservationSchema {
     }
 }
 
+/// An HxWx3 uint8 array: what a camera frame looks like on the wire.
+fn is_image(v: &Value) -> bool {
+    matches!(v, Value::NdArray(a) if a.shape().len() == 3 && a.shape()[2] == 3 && a.as_u8().is_ok())
+}
+
 fn numeric_array(key: &str, a: &NdArray) -> Result<Vec<f64>, String> {
     if a.shape().iter().filter(|&&d| d != 1).count() > 1 {
         return Err(format!(
@@ -317,6 +344,28 @@ mod tests {
             })
             .unwrap_err();
         assert!(e.contains("1 images") && e.contains("expects 2"), "{e}");
+    }
+
+    #[test]
+    fn a_one_camera_schema_takes_one_image_and_names_an_extra_one() {
+        let s = ObservationSchema {
+            image_keys: vec!["observation/image".into()],
+            ..ObservationSchema::libero()
+        };
+        // extra non-image keys are ignored, as openpi does
+        let mut one = obs(&[0.0; 8]);
+        if let Value::Map(m) = &mut one {
+            m.remove(1);
+            m.push((Value::Str("episode_id".into()), Value::UInt(3)));
+        }
+        let o = s.parse_openpi(&one).unwrap();
+        assert_eq!(o.images.len(), 1);
+        let e = s.parse_openpi(&obs(&[0.0; 8])).unwrap_err();
+        assert!(
+            e.contains("unexpected image `observation/wrist_image`")
+                && e.contains("1 image(s): observation/image"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -44,7 +44,9 @@ async fn gr1_client_packs_observations_and_actions() {
     };
     let backend = Arc::new(EchoBackend::new(16, 29, 4));
     let cfg = ServerConfig {
+        // GR1's one ego view: the client sends exactly as many views as the schema names
         schema: ObservationSchema {
+            image_keys: vec!["observation/ego_view".into()],
             state_dim: Some(58),
             ..ObservationSchema::libero()
         },

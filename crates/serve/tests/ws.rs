@@ -210,8 +210,17 @@ async fn starvla_envelope() {
     // Errors keep the connection open and echo the request id.
     let mut bad = starvla_example(&[1.0; 8], "a");
     remove(&mut bad, "lang");
+    // one view for a policy of two cameras
+    let mut one_view = starvla_example(&[1.0; 8], "a");
+    if let Value::Map(m) = &mut one_view {
+        m[0].1 = Value::Array(vec![image(224, 224, 3, 1)]);
+    }
     let cases = vec![
         (starvla_request("infer", 9, vec![bad]), "lang"),
+        (
+            starvla_request("infer", 13, vec![one_view]),
+            "has 1 view(s); the policy takes 2",
+        ),
         (starvla_request("infer", 10, vec![]), "empty"),
         (starvla_request("dance", 11, vec![]), "unknown request type"),
         (
@@ -296,6 +305,13 @@ async fn openpi_bad_inputs() {
     let mut v = good();
     remove(&mut v, "observation/wrist_image");
     cases.push(("missing key", bin(&v), "observation/wrist_image"));
+    let mut v = good();
+    set(&mut v, "observation/third_view", image(224, 224, 3, 0));
+    cases.push((
+        "unknown image key",
+        bin(&v),
+        "unexpected image `observation/third_view`",
+    ));
     let mut v = good();
     remove(&mut v, "prompt");
     cases.push(("missing prompt", bin(&v), "prompt"));

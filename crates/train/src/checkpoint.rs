@@ -227,3 +227,21 @@ pub fn resolve(dir: &Path) -> Result<PathBuf> {
             message: "neither a checkpoint nor a training output directory with checkpoints".into(),
         })
 }
+
+/// Refuses a checkpoint whose action head was written by another head version
+/// ([`policy::action_head::HEAD_VERSION`]): its weights would load and compute another function.
+pub fn check_head_version(dir: &Path) -> Result<()> {
+    let path = dir.join(POLICY_CONFIG);
+    let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
+    let config: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+    policy::action_head::DitConfig::check_version(&config["policy"]["dit"]).map_err(|e| {
+        TrainError::Checkpoint {
+            path,
+            message: e.to_string(),
+        }
+    })
+}

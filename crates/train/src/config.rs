@@ -35,8 +35,23 @@ pub struct ModelSection {
     pub visual_queries: i64,
     #[serde(default = "four")]
     pub linguistic_queries: i64,
-    /// DiT preset: tiny | dit-b | dit-l
+    /// DiT preset: tiny | small | dit-b | dit-l (starVLA QwenGR00T's defaults: interleaved
+    /// cross/self attention, `norm3` without affine, dropout 0.2 with final dropout).
     pub dit: String,
+    /// The DiT's training dropout; omitted = the preset's (0.2).
+    #[serde(default)]
+    pub dit_dropout: Option<f64>,
+    /// diffusers' `final_dropout` (a second dropout on the attention and feed-forward outputs);
+    /// omitted = the preset's (true).
+    #[serde(default)]
+    pub dit_final_dropout: Option<bool>,
+    /// Odd DiT blocks self-attend (true) or every block cross-attends to the VLM (false);
+    /// omitted = the preset's (true).
+    #[serde(default)]
+    pub dit_interleave_self_attention: Option<bool>,
+    /// `norm3` with weight and bias; omitted = the preset's (false).
+    #[serde(default)]
+    pub dit_norm_elementwise_affine: Option<bool>,
     /// Action chunk length H.
     pub horizon: i64,
     #[serde(default = "four")]
@@ -62,6 +77,25 @@ pub struct ModelSection {
 }
 
 impl ModelSection {
+    /// The DiT preset with this section's overrides.
+    pub fn dit_config(&self) -> policy::Result<policy::action_head::DitConfig> {
+        let mut dit = policy::action_head::DitConfig::preset(&self.dit)?;
+        if let Some(p) = self.dit_dropout {
+            dit.dropout = p;
+        }
+        if let Some(f) = self.dit_final_dropout {
+            dit.final_dropout = f;
+        }
+        if let Some(i) = self.dit_interleave_self_attention {
+            dit.interleave_self_attention = i;
+        }
+        if let Some(a) = self.dit_norm_elementwise_affine {
+            dit.norm_elementwise_affine = a;
+        }
+        dit.validate()?;
+        Ok(dit)
+    }
+
     /// Sets the loss weights this section names on the policy's config.
     pub fn apply_loss_weights(&self, pc: &mut policy::PolicyConfig) {
         for (weight, set) in [

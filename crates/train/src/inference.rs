@@ -4,6 +4,7 @@
 //! both drive it.
 
 use crate::checkpoint::POLICY_WEIGHTS;
+use crate::input_schema::InputSchema;
 use crate::run::NORMALIZATION_FILE;
 use crate::{Result, TrainError};
 use data::normalize::{NormalizationStats, Normalizer};
@@ -31,6 +32,8 @@ pub struct ActInput<'a> {
 
 pub struct LoadedPolicy {
     pub policy: DualCotPolicy,
+    /// The cameras, state and actions the checkpoint was trained on.
+    pub inputs: InputSchema,
     processor: ImageProcessor,
     tokenizer: Tokenizer,
     state: Option<Normalizer>,
@@ -50,17 +53,30 @@ impl LoadedPolicy {
                     message: e.to_string(),
                 }
             })?;
+        crate::checkpoint::check_head_version(dir)?;
         let pc: PolicyConfig = serde_json::from_value(config["policy"].clone()).map_err(|e| {
             TrainError::Checkpoint {
                 path: dir.to_owned(),
                 message: format!("policy config: {e}"),
             }
         })?;
-        let action_key = config["train"]["data"]["action"]
-            .as_str()
-            .unwrap_or("action")
-            .to_owned();
-        let state_key = config["train"]["data"]["state"].as_str().map(str::to_owned);
+        let bad = |message: String| TrainError::Checkpoint {
+            path: dir.join(crate::checkpoint::POLICY_CONFIG),
+            message,
+        };
+        let inputs: InputSchema = match config.get("inputs") {
+            Some(v) => {
+                serde_json::from_value(v.clone()).map_err(|e| bad(format!("inputs: {e}")))?
+            }
+            None => {
+                return Err(bad(
+                    "no `inputs` (the cameras, state and actions the policy was trained on); \
+                     the checkpoint predates them: retrain it"
+                        .into(),
+                ))
+            }
+        };
+        inputs.check(&pc).map_err(bad)?;
         let vlm_cfg = Qwen3VlConfig::from_file(&dir.join(VLM_CONFIG))?;
         let tokenizer = Tokenizer::from_file(&dir.join(TOKENIZER))?;
         let processor = ImageProcessor::from_file(dir.join(PREPROCESSOR))?;
@@ -74,18 +90,19 @@ impl LoadedPolicy {
         let stats = NormalizationStats::load(dir.join(NORMALIZATION_FILE))
             .map_err(|e| TrainError::Input(e.to_string()))?;
         let action = stats
-            .normalizer(&action_key)
+            .normalizer(&inputs.action.key)
             .map_err(|e| TrainError::Input(e.to_string()))?;
-        let state = match state_key {
-            Some(k) => Some(
+        let state = match &inputs.state {
+            Some(s) => Some(
                 stats
-                    .normalizer(&k)
+                    .normalizer(&s.key)
                     .map_err(|e| TrainError::Input(e.to_string()))?,
             ),
             None => None,
         };
         Ok(Self {
             policy,
+            inputs,
             processor,
             tokenizer,
             state,
@@ -117,6 +134,15 @@ impl LoadedPolicy {
         if batch.is_empty() {
             return Ok(Vec::new());
         }
+        if let (Some(s), Some(i)) = (
+            &self.inputs.state,
+            batch.iter().position(|input| input.state.is_none()),
+        ) {
+            return Err(TrainError::Input(format!(
+                "observation {i} has no state; the checkpoint was trained on `{}` ({} values)",
+                s.key, s.dim
+            )));
+        }
         let obs = batch
             .iter()
             .map(|input| self.observation(input))
@@ -139,8 +165,10 @@ impl LoadedPolicy {
     }
 
     /// The policy's input for one raw observation: images through the checkpoint's processor,
-    /// the instruction through its tokenizer, the state normalised.
+    /// the instruction through its tokenizer, the state normalised. The state may be left out
+    /// when only the VLM runs (inspection); acting needs it.
     pub fn observation(&self, input: &ActInput<'_>) -> Result<Observation> {
+        self.check_input(input)?;
         let images = input
             .images
             .iter()
@@ -164,5 +192,32 @@ impl LoadedPolicy {
             instruction_ids: self.tokenizer.encode(input.instruction)?,
             state,
         })
+    }
+
+    /// The observation matches what the checkpoint was trained on: one image per camera, and a
+    /// state only when the policy uses one, of its size.
+    fn check_input(&self, input: &ActInput<'_>) -> Result<()> {
+        let cameras = &self.inputs.cameras;
+        if input.images.len() != cameras.len() {
+            return Err(TrainError::Input(format!(
+                "{} image(s) given; the checkpoint was trained on {} camera(s): {}",
+                input.images.len(),
+                cameras.len(),
+                cameras.join(", ")
+            )));
+        }
+        match (&self.inputs.state, input.state) {
+            (Some(s), Some(v)) if v.len() as i64 != s.dim => Err(TrainError::Input(format!(
+                "state has {} values; the checkpoint was trained on `{}` with {}",
+                v.len(),
+                s.key,
+                s.dim
+            ))),
+            (None, Some(v)) => Err(TrainError::Input(format!(
+                "a state of {} values given; the checkpoint was trained without state",
+                v.len()
+            ))),
+            _ => Ok(()),
+        }
     }
 }

@@ -1,12 +1,15 @@
 //! `dualcot init`: a randomly initialised policy checkpoint in the layout `dualcot train` writes
 //! (weights, policy + run config, optimizer moments, trainer state at step 0, the VLM's config,
 //! tokenizer and processor, identity normalisation stats), for tests, serving smoke tests and
-//! benchmarks. It loads wherever a trained checkpoint does.
+//! benchmarks. It loads wherever a trained checkpoint does. Its action head may come from a
+//! starVLA checkpoint instead (`--starvla-head`).
 
 use crate::checkpoint::{write_checkpoint_files, TrainerState};
 use crate::inference::{PREPROCESSOR, TOKENIZER, VLM_CONFIG};
+use crate::input_schema::InputSchema;
 use crate::optim::{AdamW, AdamWConfig};
 use crate::run::NORMALIZATION_FILE;
+use crate::starvla_head::StarVlaHead;
 use crate::step::policy_parameters;
 use crate::{Result, TrainError};
 use data::normalize::{FeatureStats, NormMode, NormalizationStats, Normalizer};
@@ -105,6 +108,9 @@ pub struct InitSpec {
     pub preset: String,
     pub schema: Schema,
     pub seed: u64,
+    /// Take the action head (its sizes, action/state dims, horizon and weights) from this
+    /// starVLA checkpoint instead of drawing the tiny DiT ([`crate::starvla_head`]).
+    pub starvla_head: Option<PathBuf>,
 }
 
 /// Identity statistics: the dataset's units pass through unchanged.
@@ -121,13 +127,24 @@ fn identity(dim: usize) -> Result<Normalizer> {
     Normalizer::new(NormMode::Identity, stats, &[]).map_err(|e| TrainError::Input(e.to_string()))
 }
 
-/// The tiny preset's policy: the tiny DiT, M = 16 and N = 4 queries, a visual-CoT head for
-/// 16 patches × 256 (a 64×64 depth map in 16×16 tiles) and the tiny aux LM's width.
-fn tiny_policy(schema: Schema) -> Result<PolicyConfig> {
+/// The tiny preset's policy: the tiny DiT (or a starVLA head's), M = 16 and N = 4 queries, a
+/// visual-CoT head for 16 patches × 256 (a 64×64 depth map in 16×16 tiles) and the tiny aux
+/// LM's width.
+fn tiny_policy(schema: Schema, head: Option<&StarVlaHead>) -> Result<PolicyConfig> {
     let aux = models::presets::qwen3_lm("tiny")?;
     let mut pc = PolicyConfig::libero(DitConfig::preset("tiny")?, (16, 256), aux.hidden_size);
     pc.cot = CotMode::Both;
     pc.horizon = schema.horizon();
+    pc.cameras = schema.cameras().0.len() as i64;
+    if let Some(h) = head {
+        pc.dit = h.dit.clone();
+        pc.action_dim = h.action_dim;
+        pc.state_dim = h.state_dim;
+        pc.horizon = h.horizon;
+        pc.euler_steps = h.euler_steps;
+        pc.repeated_diffusion_steps = h.repeated_diffusion_steps;
+    }
+    pc.validate()?;
     Ok(pc)
 }
 
@@ -171,7 +188,23 @@ fn write_into(dir: &Path, spec: &InitSpec) -> Result<()> {
     }
     let vlm_cfg = Qwen3VlConfig::from_file(&dir.join(VLM_CONFIG))?;
     let tokenizer = Tokenizer::from_file(&dir.join(TOKENIZER))?;
-    let pc = tiny_policy(spec.schema)?;
+    let head = spec
+        .starvla_head
+        .as_deref()
+        .map(StarVlaHead::open)
+        .transpose()?;
+    if let Some(h) = &head {
+        let width = vlm_cfg.text_config.hidden_size;
+        if h.vlm_dim != width {
+            return Err(TrainError::Input(format!(
+                "{}: the head cross-attends to {}-wide VLM features, the {} preset's VLM is {width} wide",
+                h.weights.display(),
+                h.vlm_dim,
+                spec.preset
+            )));
+        }
+    }
+    let pc = tiny_policy(spec.schema, head.as_ref())?;
     tch::manual_seed(spec.seed as i64);
     let policy = DualCotPolicy::new(
         &vlm_cfg,
@@ -179,6 +212,9 @@ fn write_into(dir: &Path, spec: &InitSpec) -> Result<()> {
         pc,
         Device::Cpu,
     )?;
+    if let Some(h) = &head {
+        h.load_into(&policy.vs, "action_head.")?;
+    }
     let mut norm = NormalizationStats::default();
     norm.insert(ACTION, &identity(policy.config.action_dim as usize)?);
     if let Some(d) = policy.config.state_dim {
@@ -187,15 +223,22 @@ fn write_into(dir: &Path, spec: &InitSpec) -> Result<()> {
     norm.save(dir.join(NORMALIZATION_FILE))
         .map_err(|e| TrainError::Input(e.to_string()))?;
     let (cameras, side) = spec.schema.cameras();
+    let state_key = policy.config.state_dim.map(|_| STATE);
+    let inputs = InputSchema::new(&cameras, state_key, ACTION, &policy.config)?;
+    let dit = match &spec.starvla_head {
+        Some(p) => format!("starvla:{}", p.display()),
+        None => "tiny".to_owned(),
+    };
     // the run config's fields that readers of a checkpoint use, as `dualcot train` writes them
     let config = serde_json::json!({
         "train": {
-            "model": {"vlm": "preset:tiny", "cot": "both", "dit": "tiny",
+            "model": {"vlm": "preset:tiny", "cot": "both", "dit": dit,
                       "horizon": policy.config.horizon, "teacher": spec.schema.teacher()},
-            "data": {"dataset": null, "cameras": cameras, "state": STATE, "action": ACTION,
+            "data": {"dataset": null, "cameras": cameras, "state": state_key, "action": ACTION,
                      "normalization": "identity"},
         },
         "policy": policy.config,
+        "inputs": inputs,
         "init": {"preset": spec.preset, "schema": spec.schema.name(), "seed": spec.seed,
                  "image_size": [side, side]},
     });

@@ -9,6 +9,7 @@ use crate::budget::StepBudget;
 use crate::checkpoint::{restore, Checkpointer, TrainerState};
 use crate::config::{TeacherSection, TrainConfig};
 use crate::ema::Ema;
+use crate::input_schema::InputSchema;
 use crate::metrics::MetricsLog;
 use crate::optim::{AdamW, AdamWConfig, GroupConfig};
 use crate::replicas::Replicas;
@@ -24,7 +25,6 @@ use data::sample::{SampleReader, SampleSchema};
 use models::processor::{ImageProcessor, ImageProcessorConfig};
 use models::prompt::Tokenizer;
 use models::qwen3_vl::Qwen3VlConfig;
-use policy::action_head::DitConfig;
 use policy::linguistic_cot::AuxDecoder;
 use policy::sequence::PromptTokens;
 use policy::visual_cot::DepthPatchTeacher;
@@ -299,7 +299,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     };
     let aux_dim = aux.as_ref().map_or(1, |a| a.width());
 
-    let mut pc = PolicyConfig::libero(DitConfig::preset(&cfg.model.dit)?, teacher_dims, aux_dim);
+    let mut pc = PolicyConfig::libero(cfg.model.dit_config()?, teacher_dims, aux_dim);
     pc.cot = cot;
     pc.visual_queries = cfg.model.visual_queries;
     pc.linguistic_queries = cfg.model.linguistic_queries;
@@ -308,6 +308,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         .find(|h| teacher_dims.1 % h == 0)
         .unwrap_or(1);
     pc.horizon = cfg.model.horizon;
+    pc.cameras = cfg.data.cameras.len() as i64;
     pc.euler_steps = cfg.model.euler_steps;
     pc.repeated_diffusion_steps = cfg.model.repeated_diffusion_steps;
     pc.freeze_vision_tower = cfg.model.freeze_vision_tower;
@@ -397,6 +398,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     // the latest total `optim.minutes` planned, once it has planned one
     let mut budget_total: Option<u64> = None;
     if let Some(dir) = &resume_from {
+        crate::checkpoint::check_head_version(dir)?;
         let state = restore(dir, &policy.vs, &mut opt, ema.as_mut())?;
         step = state.step;
         nan_steps = state.extra["nan_steps"].as_u64().unwrap_or(0);
@@ -431,7 +433,13 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         }
         n => Some(Replicas::spawn(n - 1, &policy, &vlm_cfg, aux.as_ref())?),
     };
-    let config_json = serde_json::json!({"train": cfg, "policy": policy.config});
+    let inputs = InputSchema::new(
+        &cfg.data.cameras,
+        cfg.data.state.as_deref(),
+        &cfg.data.action,
+        &policy.config,
+    )?;
+    let config_json = serde_json::json!({"train": cfg, "policy": policy.config, "inputs": inputs});
     std::fs::write(
         out.join(RUN_CONFIG_FILE),
         serde_json::to_string_pretty(&config_json).unwrap_or_default(),

@@ -209,6 +209,7 @@ fn setup(seed: i64) -> Setup {
     let mut cfg = PolicyConfig::libero(DitConfig::preset("tiny").unwrap(), (16, 16), 64);
     cfg.visual_cot_heads = 2;
     cfg.horizon = 4;
+    cfg.cameras = 1;
     tch::manual_seed(seed);
     let policy = DualCotPolicy::new(
         &vlm_cfg,

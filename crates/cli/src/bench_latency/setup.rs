@@ -165,7 +165,8 @@ fn random_policy(
     let d = cfg.text_config.hidden_size;
     // the visual CoT head's teacher shape and the aux width only size parameters that
     // inference never runs
-    let pc = PolicyConfig::libero(DitConfig::preset(dit)?, (256, 64), d);
+    let mut pc = PolicyConfig::libero(DitConfig::preset(dit)?, (256, 64), d);
+    pc.cameras = images as i64;
     tch::manual_seed(0);
     let policy = DualCotPolicy::new(&cfg, tokens, pc, device)?;
     let pixels = probe

@@ -44,6 +44,11 @@ pub fn record_goal_demos(out: &Path) {
 
 /// `dualcot serve --checkpoint DIR` on a free local port, returned once it accepts connections.
 pub fn serve(checkpoint: &Path) -> (Child, u16) {
+    serve_with(checkpoint, &[])
+}
+
+/// [`serve`] with more arguments.
+pub fn serve_with(checkpoint: &Path, args: &[&str]) -> (Child, u16) {
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -53,6 +58,7 @@ pub fn serve(checkpoint: &Path) -> (Child, u16) {
         .args(["serve", "--checkpoint"])
         .arg(checkpoint)
         .args(["--port", &port.to_string()])
+        .args(args)
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .spawn()
@@ -69,17 +75,24 @@ pub fn serve(checkpoint: &Path) -> (Child, u16) {
 /// dirs `<name>-demos`, `<name>-run`) and returns the run directory: a real trained checkpoint
 /// for tests that serve or evaluate one.
 pub fn train_tiny_checkpoint(name: &str) -> PathBuf {
+    train_tiny_checkpoint_with(name, &[])
+}
+
+/// [`train_tiny_checkpoint`] with more `--set key=value` overrides.
+pub fn train_tiny_checkpoint_with(name: &str, sets: &[&str]) -> PathBuf {
     let demos = tmp(&format!("{name}-demos"));
     let out = tmp(&format!("{name}-run"));
     record_goal_demos(&demos);
-    let trained = dualcot()
-        .args(["train", "--config", "configs/sim_tiny.toml", "--quiet"])
+    let mut cmd = dualcot();
+    cmd.args(["train", "--config", "configs/sim_tiny.toml", "--quiet"])
         .args(["--set", &format!("data.dataset={}", demos.display())])
         .args(["--set", &format!("output.dir={}", out.display())])
         .args(["--set", "optim.steps=2", "--set", "optim.batch_size=2"])
-        .args(["--set", "model.aux_pretrain_steps=2"])
-        .output()
-        .expect("run dualcot train");
+        .args(["--set", "model.aux_pretrain_steps=2"]);
+    for set in sets {
+        cmd.args(["--set", set]);
+    }
+    let trained = cmd.output().expect("run dualcot train");
     assert!(
         trained.status.success(),
         "dualcot train failed: {}",
