@@ -34,6 +34,26 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
     (a - b).abs().max().double_value(&[])
 }
 
+/// An action head of the spec's sizes at the root of a fresh VarStore (random weights).
+fn head_of(spec: &StarVlaHead) -> (VarStore, ActionHead) {
+    let vs = VarStore::new(Device::Cpu);
+    let head = ActionHead::new(
+        vs.root(),
+        &spec.dit,
+        spec.vlm_dim,
+        spec.action_dim,
+        spec.state_dim,
+    )
+    .unwrap();
+    (vs, head)
+}
+
+/// The error of loading the spec's checkpoint into a head of the spec's sizes.
+fn load_err(spec: &StarVlaHead) -> String {
+    let (vs, _head) = head_of(spec);
+    spec.load_into(&vs, "").unwrap_err().to_string()
+}
+
 struct Case {
     head: ActionHead,
     _vs: VarStore,
@@ -44,15 +64,7 @@ struct Case {
 fn load(name: &str) -> Case {
     let dir = case_dir(name);
     let spec = StarVlaHead::open(&dir.join("checkpoints/steps_0_model.safetensors")).unwrap();
-    let vs = VarStore::new(Device::Cpu);
-    let head = ActionHead::new(
-        vs.root(),
-        &spec.dit,
-        spec.vlm_dim,
-        spec.action_dim,
-        spec.state_dim,
-    )
-    .unwrap();
+    let (vs, head) = head_of(&spec);
     spec.load_into(&vs, "").unwrap();
     let io = read_safetensors(&dir.join("io.safetensors")).unwrap();
     Case {
@@ -154,16 +166,7 @@ fn a_missing_tensor_is_named_and_training_dropout_changes_the_velocity() {
     let dir = case_dir("interleaved");
     let mut spec = StarVlaHead::open(&dir.join("checkpoints/steps_0_model.safetensors")).unwrap();
     spec.dit.norm_elementwise_affine = true;
-    let vs = VarStore::new(Device::Cpu);
-    ActionHead::new(
-        vs.root(),
-        &spec.dit,
-        spec.vlm_dim,
-        spec.action_dim,
-        spec.state_dim,
-    )
-    .unwrap();
-    let err = spec.load_into(&vs, "").unwrap_err().to_string();
+    let err = load_err(&spec);
     assert!(
         err.contains("norm3"),
         "a missing norm3 tensor must be named: {err}"
@@ -225,16 +228,7 @@ fn unsupported_configs_and_unplaced_tensors_are_named() {
         let err = match StarVlaHead::open(&ckpt) {
             Err(e) => e.to_string(),
             Ok(spec) => {
-                let vs = VarStore::new(Device::Cpu);
-                ActionHead::new(
-                    vs.root(),
-                    &spec.dit,
-                    spec.vlm_dim,
-                    spec.action_dim,
-                    spec.state_dim,
-                )
-                .unwrap();
-                spec.load_into(&vs, "").unwrap_err().to_string()
+                load_err(&spec)
             }
         };
         println!("{to}: {err}");
@@ -247,16 +241,7 @@ fn unsupported_configs_and_unplaced_tensors_are_named() {
     )
     .unwrap();
     let spec = StarVlaHead::open(&ckpt).unwrap();
-    let vs = VarStore::new(Device::Cpu);
-    ActionHead::new(
-        vs.root(),
-        &spec.dit,
-        spec.vlm_dim,
-        spec.action_dim,
-        spec.state_dim,
-    )
-    .unwrap();
-    let err = spec.load_into(&vs, "").unwrap_err().to_string();
+    let err = load_err(&spec);
     assert!(
         err.contains("no place") && err.contains("action_model.model.transformer_blocks.3."),
         "{err}"
