@@ -227,9 +227,7 @@ fn unsupported_configs_and_unplaced_tensors_are_named() {
         std::fs::write(scratch.join("config.yaml"), yaml.replace(from, to)).unwrap();
         let err = match StarVlaHead::open(&ckpt) {
             Err(e) => e.to_string(),
-            Ok(spec) => {
-                load_err(&spec)
-            }
+            Ok(spec) => load_err(&spec),
         };
         println!("{to}: {err}");
         assert!(err.contains(needle), "`{to}`: {err}");
