@@ -38,8 +38,6 @@ struct RunConfig {
 
 #[derive(Deserialize)]
 struct Framework {
-    #[serde(default)]
-    name: Option<String>,
     action_model: ActionModel,
 }
 
@@ -86,7 +84,9 @@ struct ActionModel {
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct DiffusionModel {
-    cross_attention_dim: i64,
+    /// starVLA sets it to the VLM's width when it builds the head, so run configs may lack it.
+    #[serde(default)]
+    cross_attention_dim: Option<i64>,
     #[serde(default)]
     num_attention_heads: Option<i64>,
     #[serde(default)]
@@ -175,6 +175,50 @@ fn d_gelu() -> String {
     "gelu-approximate".into()
 }
 
+/// `QwenGR00TDefaultConfig.action_model` (starVLA 0ed0aad): what a QwenGR00T run's YAML
+/// overrides. `cross_attention_dim` is left out: starVLA sets it to the VLM's width at run time.
+const QWEN_GR00T_DEFAULTS: &str = "
+action_model_type: DiT-B
+action_hidden_dim: 1024
+hidden_size: 1024
+add_pos_embed: true
+max_seq_len: 1024
+action_dim: 7
+state_dim: 7
+action_horizon: 8
+repeated_diffusion_steps: 8
+noise_beta_alpha: 1.5
+noise_beta_beta: 1.0
+noise_s: 0.999
+num_timestep_buckets: 1000
+num_inference_timesteps: 4
+num_target_vision_tokens: 32
+diffusion_model_cfg:
+  dropout: 0.2
+  final_dropout: true
+  interleave_self_attention: true
+  norm_type: ada_norm
+  num_layers: 16
+  output_dim: 1024
+  positional_embeddings: null
+";
+
+/// Puts each key of `defaults` into `value` where `value` lacks it, recursively into maps.
+fn merge_under(value: &mut serde_yaml::Value, defaults: &serde_yaml::Value) {
+    let (serde_yaml::Value::Mapping(have), serde_yaml::Value::Mapping(want)) = (value, defaults)
+    else {
+        return;
+    };
+    for (k, d) in want {
+        match have.get_mut(k) {
+            Some(v) => merge_under(v, d),
+            None => {
+                have.insert(k.clone(), d.clone());
+            }
+        }
+    }
+}
+
 /// starVLA's `DiTConfig` table: (inner width, heads, head dim).
 fn dit_type(name: &str) -> Option<(i64, i64, i64)> {
     match name {
@@ -197,20 +241,47 @@ impl StarVlaHead {
         let config_path = run.join("config.yaml");
         let text =
             std::fs::read_to_string(&config_path).map_err(|e| TrainError::io(&config_path, e))?;
-        let de = serde_yaml::Deserializer::from_str(&text);
-        let cfg: RunConfig =
-            serde_path_to_error::deserialize(de).map_err(|e| bad(&config_path, e.to_string()))?;
-        let head = Self::from_config(cfg.framework.action_model, checkpoint)
-            .map_err(|message| bad(&config_path, message))?;
-        if let Some(name) = cfg.framework.name.as_deref() {
-            if !name.contains("GR00T") {
-                println!(
-                    "{}: framework `{name}`; its action_model is read as starVLA's FlowmatchingActionHead",
-                    config_path.display()
-                );
+        let mut yaml: serde_yaml::Value =
+            serde_yaml::from_str(&text).map_err(|e| bad(&config_path, e.to_string()))?;
+        // starVLA builds a QwenGR00T head from its framework defaults under the run's YAML
+        // (`merge_framework_config`), so keys the YAML leaves out take those, not the classes'.
+        let name = yaml["framework"]["name"].as_str().map(str::to_owned);
+        match name.as_deref() {
+            Some("QwenGR00T") => {
+                let defaults: serde_yaml::Value = serde_yaml::from_str(QWEN_GR00T_DEFAULTS)
+                    .map_err(|e| bad(&config_path, e.to_string()))?;
+                merge_under(&mut yaml["framework"]["action_model"], &defaults);
             }
+            other => println!(
+                "{}: framework {}: no framework defaults applied, so keys left out of \
+                 action_model take FlowmatchingActionHead's and the DiT's own defaults",
+                config_path.display(),
+                other.map_or("not named".to_string(), |n| format!("`{n}`"))
+            ),
         }
-        Ok(head)
+        let cfg: RunConfig =
+            serde_path_to_error::deserialize(yaml).map_err(|e| bad(&config_path, e.to_string()))?;
+        let mut a = cfg.framework.action_model;
+        if a.diffusion_model_cfg.cross_attention_dim.is_none() {
+            // the width block 0 (a cross-attention block in both layouts) reads
+            let key = format!("{PREFIX}model.transformer_blocks.0.attn1.to_k.weight");
+            let weights = Weights::open(checkpoint)?;
+            let width = weights
+                .shape(&key)
+                .and_then(|s| s.get(1).copied())
+                .ok_or_else(|| {
+                    bad(
+                        checkpoint,
+                        format!(
+                        "{} gives no diffusion_model_cfg.cross_attention_dim and the checkpoint \
+                         has no `{key}` to read the VLM width from",
+                        config_path.display()
+                    ),
+                    )
+                })?;
+            a.diffusion_model_cfg.cross_attention_dim = Some(width);
+        }
+        Self::from_config(a, checkpoint).map_err(|message| bad(&config_path, message))
     }
 
     fn from_config(a: ActionModel, weights: &Path) -> std::result::Result<Self, String> {
@@ -319,7 +390,9 @@ impl StarVlaHead {
         dit.validate().map_err(|e| e.to_string())?;
         Ok(Self {
             dit,
-            vlm_dim: d.cross_attention_dim,
+            vlm_dim: d
+                .cross_attention_dim
+                .ok_or_else(|| dk("cross_attention_dim") + " is missing")?,
             action_dim: a.action_dim,
             state_dim,
             horizon: a.action_horizon,

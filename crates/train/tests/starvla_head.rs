@@ -245,3 +245,71 @@ fn unsupported_configs_and_unplaced_tensors_are_named() {
         "{err}"
     );
 }
+
+/// A QwenGR00T run's YAML names only what it overrides: the rest comes from starVLA's
+/// `QwenGR00TDefaultConfig` (interleaved DiT-B of 16 blocks, dropout 0.2, no per-block positional
+/// embedding, ...), as starVLA builds it; another framework gets no such defaults, so the DiT
+/// class's own (a sinusoidal per-block embedding) is refused by name.
+#[test]
+fn a_qwen_gr00t_yaml_takes_starvlas_framework_defaults() {
+    let run = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("starvla-defaults");
+    let _ = std::fs::remove_dir_all(&run);
+    std::fs::create_dir_all(run.join("checkpoints")).unwrap();
+    let ckpt = run.join("checkpoints/steps_10_model.safetensors");
+    let yaml = |name: &str| {
+        format!(
+            "framework:\n  name: {name}\n  action_model:\n    action_model_type: DiT-B\n    \
+             action_dim: 7\n    action_horizon: 8\n    num_inference_timesteps: 4\n    \
+             diffusion_model_cfg:\n      cross_attention_dim: 2560\n"
+        )
+    };
+    std::fs::write(run.join("config.yaml"), yaml("QwenGR00T")).unwrap();
+    let spec = StarVlaHead::open(&ckpt).unwrap();
+    let d = &spec.dit;
+    assert_eq!(
+        (d.layers, d.heads, d.head_dim, d.output_dim),
+        (16, 12, 64, 1024)
+    );
+    assert_eq!(
+        (d.future_tokens, d.max_horizon, d.state_hidden),
+        (32, 1024, 1024)
+    );
+    assert!(d.interleave_self_attention && !d.norm_elementwise_affine && d.final_dropout);
+    assert_eq!(d.dropout, 0.2);
+    assert_eq!(
+        (spec.vlm_dim, spec.action_dim, spec.state_dim),
+        (2560, 7, Some(7))
+    );
+    assert_eq!(
+        (
+            spec.horizon,
+            spec.euler_steps,
+            spec.repeated_diffusion_steps
+        ),
+        (8, 4, 8)
+    );
+
+    std::fs::write(run.join("config.yaml"), yaml("SomeOtherFramework")).unwrap();
+    let err = StarVlaHead::open(&ckpt).unwrap_err().to_string();
+    assert!(err.contains("positional_embeddings"), "{err}");
+
+    // run configs may lack cross_attention_dim (starVLA sets it from the VLM): the checkpoint's
+    // first cross-attention block gives it
+    let without = yaml("QwenGR00T").replace(
+        "    diffusion_model_cfg:\n      cross_attention_dim: 2560\n",
+        "",
+    );
+    assert!(!without.contains("cross_attention_dim"));
+    std::fs::write(run.join("config.yaml"), &without).unwrap();
+    let err = StarVlaHead::open(&ckpt).unwrap_err().to_string();
+    assert!(
+        err.contains("steps_10_model.safetensors"),
+        "no checkpoint to read: {err}"
+    );
+    std::fs::copy(
+        case_dir("interleaved").join("checkpoints/steps_0_model.safetensors"),
+        &ckpt,
+    )
+    .unwrap();
+    assert_eq!(StarVlaHead::open(&ckpt).unwrap().vlm_dim, 64);
+}
