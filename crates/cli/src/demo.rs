@@ -64,7 +64,7 @@ pub struct DemoArgs {
     /// instruction, word for word, in four of the six), the same state instructed with that
     /// clause alone and the expert staying. At 16 `long` gained in two of three seeds and not
     /// in the third, and the average fell by 4.2 points on the mean, so the default is none
-    /// (docs/demo-experiments.md, session 24).
+    /// (docs/demo-experiments.md, the 2026-12-18 run (5ac6917)).
     #[arg(long, default_value_t = 0)]
     pub prefix_stays: usize,
     /// Seed of training (initialisation, batches, noise) and of the evaluation episodes.
