@@ -12,18 +12,25 @@ use tch::{Kind, Tensor};
 /// Reads and deserialises a JSON file; a missing or mistyped field is reported by its full path
 /// (`text_config.hidden_size`).
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T> {
-    let text = std::fs::read_to_string(path).map_err(|source| ModelError::Io {
+    parse_json(&read_text(path)?, path)
+}
+
+/// A text file's contents; the error names the file.
+pub fn read_text(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|source| ModelError::Io {
         path: path.to_owned(),
         source,
-    })?;
-    parse_json(&text, path)
+    })
 }
 
 /// As [`read_json`], from text already read (`path` is only used in messages).
 pub fn parse_json<T: serde::de::DeserializeOwned>(text: &str, path: &Path) -> Result<T> {
     let de = &mut serde_json::Deserializer::from_str(text);
     serde_path_to_error::deserialize(de).map_err(|e| {
-        let field = e.path().to_string();
+        let field = match e.path().to_string() {
+            root if root == "." => "(top level)".to_owned(),
+            field => field,
+        };
         let inner = e.into_inner();
         if inner.is_syntax() || inner.is_eof() {
             ModelError::Json {

@@ -24,5 +24,6 @@ pub mod processor;
 pub mod prompt;
 pub mod qwen3;
 pub mod qwen3_vl;
+pub mod rope_config;
 
 pub use error::{ModelError, Result};

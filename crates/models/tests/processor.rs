@@ -1,4 +1,6 @@
-//! Parity of `models::processor` with transformers' slow `Qwen2VLImageProcessor` (goldens made by
+//! Parity of `models::processor` with transformers' PIL-backed Qwen2-VL image processor
+//! (4.57.6 `Qwen2VLImageProcessor`, 5.27.1 `Qwen2VLImageProcessorPil`, each with the
+//! `preprocessor_config.json` its version writes; goldens made by
 //! `python/goldens/make_goldens.py`), plus its error paths.
 
 use std::path::PathBuf;
@@ -18,6 +20,9 @@ fn fixture(rel: &str) -> PathBuf {
 fn tiny_processor() -> ImageProcessor {
     ImageProcessor::from_file(fixture("qwen3vl_tiny/preprocessor_config.json")).unwrap()
 }
+
+/// The fixture roots of the two layouts: (label, prefix under fixtures/).
+const LAYOUTS: [(&str, &str); 2] = [("transformers 4.57.6", ""), ("transformers 5.27.1", "tf5/")];
 
 fn read(rel: &str) -> Vec<u8> {
     let path = fixture(rel);
@@ -54,13 +59,13 @@ fn tensor_f32(t: &tch::Tensor) -> Vec<f32> {
 /// Compares one processed image with its goldens; returns (differing resized values, max
 /// resized diff, max pixel_values diff).
 fn compare(
+    proc: &ImageProcessor,
     st: &SafeTensors,
     image: &str,
     pv_key: &str,
     grid_key: &str,
     resized_key: &str,
 ) -> (usize, i32, f32) {
-    let proc = tiny_processor();
     let img = load_image(fixture(image)).unwrap();
     let out = proc.preprocess(&img).unwrap();
 
@@ -103,12 +108,39 @@ fn compare(
 
 #[test]
 fn processor_goldens() {
-    let bytes = read("goldens/processor.safetensors");
-    let st = SafeTensors::deserialize(&bytes).unwrap();
+    for (layout, root) in LAYOUTS {
+        let proc = ImageProcessor::from_file(fixture(&format!(
+            "{root}qwen3vl_tiny/preprocessor_config.json"
+        )))
+        .unwrap();
+        let bytes = read(&format!("{root}goldens/processor.safetensors"));
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        println!("{layout}:");
+        check_processor_goldens(&proc, &st);
+    }
+}
+
+/// transformers 5 writes the pixel budget only as `size` (4.x also as `min_pixels`/`max_pixels`):
+/// both files give the same settings.
+#[test]
+fn both_layouts_give_the_same_processor_settings() {
+    let v5 =
+        ImageProcessor::from_file(fixture("tf5/qwen3vl_tiny/preprocessor_config.json")).unwrap();
+    let text =
+        std::fs::read_to_string(fixture("tf5/qwen3vl_tiny/preprocessor_config.json")).unwrap();
+    assert!(
+        !text.contains("min_pixels") && text.contains("shortest_edge"),
+        "{text}"
+    );
+    assert_eq!(v5.config(), tiny_processor().config());
+}
+
+fn check_processor_goldens(proc: &ImageProcessor, st: &SafeTensors) {
     let tol = 2.0 / 255.0 + 1e-6;
     for name in NAMES {
         let (n_diff, max_diff, max_pv) = compare(
-            &st,
+            proc,
+            st,
             &format!("images/proc_{name}.png"),
             &format!("pixel_values_{name}"),
             &format!("image_grid_thw_{name}"),
@@ -139,8 +171,14 @@ fn vlm_forward_goldens_pixel_values() {
     ] {
         let bytes = read(file);
         let st = SafeTensors::deserialize(&bytes).unwrap();
-        let (n_diff, max_diff, max_pv) =
-            compare(&st, image, "pixel_values", "image_grid_thw", "resized_u8");
+        let (n_diff, max_diff, max_pv) = compare(
+            &tiny_processor(),
+            &st,
+            image,
+            "pixel_values",
+            "image_grid_thw",
+            "resized_u8",
+        );
         println!("{file}: resized differing {n_diff} (max {max_diff}), pixel_values max |diff| {max_pv:e}");
         assert!(
             max_diff <= 1,

@@ -1,18 +1,24 @@
-//! Qwen3-VL parity against transformers 4.57.6 on the tiny golden checkpoint
-//! (`python/goldens/make_goldens.py`): positions, vision tower, DeepStack, hidden states,
-//! logits, gradients, greedy generation — all in f32 on the CPU.
+//! Qwen3-VL parity against transformers on the tiny golden checkpoints
+//! (`python/goldens/make_goldens.py`), one written by transformers 4.57.6 (`rope_theta` +
+//! `rope_scaling`) and one by 5.27.1 (`rope_parameters`, vision θ 20000): positions, vision
+//! tower, DeepStack, hidden states, logits, gradients, greedy generation — all in f32 on the CPU.
 
 mod common;
 
-use common::{fixtures, max_abs_diff, max_abs_diff_masked, rel_diff, Golden, TOL};
+use common::{fixtures, layouts, max_abs_diff, max_abs_diff_masked, rel_diff, Golden, TOL};
 use models::qwen3_vl::{GridThw, Qwen3Vl, VlInputs};
+use std::path::Path;
 use tch::{Device, Kind, Tensor};
 
 /// The tiny checkpoint, loaded per test (tch tensors are not `Sync`, and loading takes ms).
-fn model() -> Qwen3Vl {
-    Qwen3Vl::from_pretrained(&fixtures().join("qwen3vl_tiny"), Device::Cpu, Kind::Float)
+fn model_in(root: &Path) -> Qwen3Vl {
+    Qwen3Vl::from_pretrained(&root.join("qwen3vl_tiny"), Device::Cpu, Kind::Float)
         .expect("load tiny Qwen3-VL")
         .1
+}
+
+fn model() -> Qwen3Vl {
+    model_in(&fixtures())
 }
 
 fn inputs(g: &Golden) -> VlInputs {
@@ -29,11 +35,18 @@ fn inputs(g: &Golden) -> VlInputs {
     }
 }
 
-/// Positions, vision features, DeepStack features, hidden states and logits of one case.
+/// Positions, vision features, DeepStack features, hidden states and logits of one case, in
+/// both layouts.
 fn check_forward(case: &str) {
+    for (layout, root) in layouts() {
+        check_forward_in(&root, &format!("{case} ({layout})"), case);
+    }
+}
+
+fn check_forward_in(root: &Path, case: &str, golden: &str) {
     let _guard = tch::no_grad_guard();
-    let g = Golden::load(case);
-    let m = model();
+    let g = Golden::load_in(root, golden);
+    let m = model_in(root);
     let inp = inputs(&g);
     let mask = inp.attention_mask.as_ref().map(|t| t.shallow_clone());
 
@@ -49,14 +62,45 @@ fn check_forward(case: &str) {
     }
 
     let out = m.forward(&inp).unwrap();
-    // positions only matter at real tokens; pads get 1 on both sides anyway
+    // Positions only matter at real tokens (transformers 4.57 writes 1 at pads, 5.27 writes 0).
+    let golden_pos = g.get("position_ids");
+    let (ours, theirs) = match &mask {
+        Some(m) => {
+            let keep = m.ne(0).unsqueeze(0).expand_as(&golden_pos);
+            (
+                out.position_ids.masked_select(&keep),
+                golden_pos.masked_select(&keep),
+            )
+        }
+        None => (out.position_ids.flatten(0, -1), golden_pos.flatten(0, -1)),
+    };
     assert_eq!(
-        Vec::<i64>::try_from(out.position_ids.flatten(0, -1)).unwrap(),
-        Vec::<i64>::try_from(g.get("position_ids").flatten(0, -1)).unwrap(),
+        Vec::<i64>::try_from(ours).unwrap(),
+        Vec::<i64>::try_from(theirs).unwrap(),
         "{case}: position_ids differ"
     );
+    // rope_deltas = next position - sequence length. 4.57 takes the padded length L, 5.27 the
+    // sample's own length n (its decode step adds n, not L); ours follow 4.57.
     let deltas: Vec<i64> = g.get("rope_deltas").flatten(0, -1).try_into().unwrap();
-    assert_eq!(out.rope_deltas, deltas, "{case}: rope deltas");
+    let padding: Vec<i64> = match &mask {
+        Some(m) if root.ends_with("tf5") => {
+            let l = m.size()[1];
+            let n: Vec<i64> = m
+                .ne(0)
+                .sum_dim_intlist(1, false, tch::Kind::Int64)
+                .try_into()
+                .unwrap();
+            n.iter().map(|&n| l - n).collect()
+        }
+        _ => vec![0; deltas.len()],
+    };
+    let ours: Vec<i64> = out
+        .rope_deltas
+        .iter()
+        .zip(&padding)
+        .map(|(d, p)| d + p)
+        .collect();
+    assert_eq!(ours, deltas, "{case}: rope deltas");
 
     let d_h = max_abs_diff_masked(
         &out.last_hidden_state,
@@ -92,8 +136,14 @@ fn two_images_in_one_prompt() {
 
 #[test]
 fn gradients_reach_input_embeddings_and_pixels() {
-    let g = Golden::load("vl_grad");
-    let m = model();
+    for (layout, root) in layouts() {
+        check_gradients(&root, layout);
+    }
+}
+
+fn check_gradients(root: &Path, layout: &str) {
+    let g = Golden::load_in(root, "vl_grad");
+    let m = model_in(root);
     let inp = inputs(&g);
     let embeds = m
         .embed_tokens(&inp.input_ids)
@@ -125,24 +175,35 @@ fn gradients_reach_input_embeddings_and_pixels() {
     let r_emb = rel_diff(&embeds.grad(), &g.get("grad_inputs_embeds"));
     let r_pix = rel_diff(&pixels.grad(), &g.get("grad_pixel_values"));
     println!(
-        "vl_grad: loss |Δ| {d_loss:.2e}, grad embeds rel {r_emb:.2e}, grad pixels rel {r_pix:.2e}"
+        "vl_grad ({layout}): loss |Δ| {d_loss:.2e}, grad embeds rel {r_emb:.2e}, grad pixels rel {r_pix:.2e}"
     );
-    assert!(d_loss <= 1e-3 * g.get("loss").abs().double_value(&[0]).max(1.0));
-    assert!(r_emb <= TOL, "grad_inputs_embeds relative {r_emb:e}");
-    assert!(r_pix <= TOL, "grad_pixel_values relative {r_pix:e}");
+    assert!(
+        d_loss <= 1e-3 * g.get("loss").abs().double_value(&[0]).max(1.0),
+        "{layout}: loss |Δ| {d_loss:e}"
+    );
+    assert!(
+        r_emb <= TOL,
+        "{layout}: grad_inputs_embeds relative {r_emb:e}"
+    );
+    assert!(
+        r_pix <= TOL,
+        "{layout}: grad_pixel_values relative {r_pix:e}"
+    );
 }
 
 #[test]
 fn greedy_generation_matches() {
-    let g = Golden::load("vl_generate");
-    let m = model();
-    let inp = inputs(&g);
-    let prompt_len = inp.input_ids.size()[1] as usize;
-    let expected = g.i64_rows("generated_ids").remove(0);
-    let new = m
-        .generate_greedy(&inp, expected.len() - prompt_len, None)
-        .unwrap();
-    assert_eq!(new, expected[prompt_len..], "greedy ids differ");
+    for (layout, root) in layouts() {
+        let g = Golden::load_in(&root, "vl_generate");
+        let m = model_in(&root);
+        let inp = inputs(&g);
+        let prompt_len = inp.input_ids.size()[1] as usize;
+        let expected = g.i64_rows("generated_ids").remove(0);
+        let new = m
+            .generate_greedy(&inp, expected.len() - prompt_len, None)
+            .unwrap();
+        assert_eq!(new, expected[prompt_len..], "{layout}: greedy ids differ");
+    }
 }
 
 #[test]
@@ -203,5 +264,41 @@ fn half_precision_checkpoints_load_and_stay_close() {
         let rel = max_abs_diff(&out.last_hidden_state, &reference) / scale;
         println!("{kind:?}: hidden max|Δ| / max|ref| = {rel:.2e}");
         assert!(rel <= tol, "{kind:?} relative error {rel:e}");
+    }
+}
+
+/// The 5.27 goldens tell a loader that reads `rope_parameters` from one that does not: with the
+/// vision θ or the text θ of the file replaced by the values a 4.x-only reader would take
+/// (10000 for vision, Qwen3's 10000 for text), the hidden states miss the goldens by far.
+#[test]
+fn transformers5_goldens_depend_on_the_rope_parameters() {
+    let _guard = tch::no_grad_guard();
+    let root = fixtures().join("tf5");
+    let g = Golden::load_in(&root, "vl_single");
+    let edits: [(&str, &str); 2] = [("vision_config", "vision θ"), ("text_config", "text θ")];
+    for (section, what) in edits {
+        let dir =
+            std::path::PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("tf5-{section}"));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        for entry in std::fs::read_dir(root.join("qwen3vl_tiny")).unwrap() {
+            let entry = entry.unwrap();
+            std::fs::copy(entry.path(), dir.join(entry.file_name())).unwrap();
+        }
+        let path = dir.join("config.json");
+        let mut cfg: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+        cfg[section]["rope_parameters"]["rope_theta"] = serde_json::json!(10000.0);
+        std::fs::write(&path, cfg.to_string()).unwrap();
+        let m = Qwen3Vl::from_pretrained(&dir, Device::Cpu, Kind::Float)
+            .unwrap()
+            .1;
+        let out = m.forward(&inputs(&g)).unwrap();
+        let d = max_abs_diff(&out.last_hidden_state, &g.get("last_hidden_state"));
+        println!("{what} 10000 instead of the file's: hidden max|Δ| {d:.2e}");
+        assert!(
+            d > 100.0 * TOL,
+            "{what}: the goldens do not depend on it (max|Δ| {d:e})"
+        );
     }
 }

@@ -3,14 +3,26 @@
 
 mod common;
 
-use common::{fixtures, max_abs_diff, Golden, TOL};
+use common::{fixtures, layouts, max_abs_diff, Golden, TOL};
 use models::pipeline::VlmPipeline;
 use models::processor::load_image;
+use std::path::Path;
 use tch::{Device, Kind};
 
+/// Worst (pixel, hidden) max|Δ| of a case over both layouts (each a checkpoint directory with
+/// its own config.json, preprocessor_config.json and tokenizer files).
 fn check(case: &str, image: &str) -> (f64, f64) {
-    let g = Golden::load(case);
-    let p = VlmPipeline::load(&fixtures().join("qwen3vl_tiny"), Device::Cpu, Kind::Float).unwrap();
+    let mut worst = (0.0f64, 0.0f64);
+    for (layout, root) in layouts() {
+        let (d_pix, d_h) = check_in(&root, &format!("{case} ({layout})"), case, image);
+        worst = (worst.0.max(d_pix), worst.1.max(d_h));
+    }
+    worst
+}
+
+fn check_in(root: &Path, case: &str, golden: &str, image: &str) -> (f64, f64) {
+    let g = Golden::load_in(root, golden);
+    let p = VlmPipeline::load(&root.join("qwen3vl_tiny"), Device::Cpu, Kind::Float).unwrap();
     let img = load_image(fixtures().join("images").join(image)).unwrap();
     let prompt = p
         .prepare(&img, "pick up the red block and place it in the bowl")

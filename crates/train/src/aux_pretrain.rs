@@ -161,7 +161,7 @@ pub fn save_aux_lm(
         "vocab_size": cfg.vocab_size, "hidden_size": cfg.hidden_size, "intermediate_size": cfg.intermediate_size,
         "num_hidden_layers": cfg.num_hidden_layers, "num_attention_heads": cfg.num_attention_heads,
         "num_key_value_heads": cfg.kv_heads(), "head_dim": cfg.head_dim(), "hidden_act": cfg.hidden_act,
-        "rms_norm_eps": cfg.rms_norm_eps, "rope_theta": cfg.rope_theta,
+        "rms_norm_eps": cfg.rms_norm_eps, "rope_theta": cfg.rope.theta,
         "tie_word_embeddings": cfg.tie_word_embeddings.unwrap_or(false),
         "max_position_embeddings": cfg.max_position_embeddings, "torch_dtype": "float32",
     });

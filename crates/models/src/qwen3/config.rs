@@ -1,7 +1,10 @@
 //! The text-model config shared by Qwen3 (`Qwen3Config`) and Qwen3-VL (`text_config`), parsed
-//! from the real `config.json`. Unknown keys are ignored; required ones are reported by name.
+//! from the real `config.json` in the transformers 4.x or 5.x layout. Keys that do not change
+//! the function (`dtype`, `use_cache`, ...) are ignored; required ones are reported by name.
 
+use crate::checkpoint::parse_json;
 use crate::nn::Activation;
+use crate::rope_config::{self, RopeFamily, RopeKeys, RopeParams, TextRope};
 use crate::{ModelError, Result};
 use serde::Deserialize;
 use std::path::Path;
@@ -21,10 +24,19 @@ pub struct TextConfig {
     pub hidden_act: String,
     #[serde(default = "default_eps")]
     pub rms_norm_eps: f64,
-    #[serde(default = "default_theta")]
-    pub rope_theta: f64,
+    /// RoPE keys as written: 4.x `rope_theta` + `rope_scaling`, 5.x `rope_parameters`.
     #[serde(default)]
-    pub rope_scaling: Option<RopeScaling>,
+    rope_theta: Option<f64>,
+    #[serde(default)]
+    rope_scaling: Option<RopeParams>,
+    #[serde(default)]
+    rope_parameters: Option<RopeParams>,
+    /// Top level of a Qwen3 `config.json` (a Qwen3-VL file has it next to `text_config`).
+    #[serde(default)]
+    transformers_version: Option<String>,
+    /// The rotary the keys above resolve to ([`TextConfig::resolve`]).
+    #[serde(skip, default = "unresolved")]
+    pub rope: TextRope,
     #[serde(default)]
     pub attention_bias: bool,
     #[serde(default)]
@@ -33,32 +45,55 @@ pub struct TextConfig {
     pub max_position_embeddings: i64,
 }
 
-/// `rope_scaling` as Qwen3-VL writes it: `{rope_type: "default", mrope_section: [24, 20, 20],
-/// mrope_interleaved: true}` (Qwen2-VL style files say `type: "mrope"`).
-#[derive(Debug, Clone, Deserialize)]
-pub struct RopeScaling {
-    #[serde(default, alias = "type")]
-    pub rope_type: Option<String>,
-    #[serde(default)]
-    pub mrope_section: Option<Vec<i64>>,
-    #[serde(default)]
-    pub mrope_interleaved: Option<bool>,
-}
-
 fn default_act() -> String {
     "silu".into()
 }
 fn default_eps() -> f64 {
     1e-6
 }
-fn default_theta() -> f64 {
-    10000.0
+/// Before [`TextConfig::resolve`]: a θ the rotary refuses.
+fn unresolved() -> TextRope {
+    TextRope {
+        theta: f64::NAN,
+        mrope_section: None,
+    }
 }
 fn default_max_pos() -> i64 {
     32768
 }
 
 impl TextConfig {
+    /// A Qwen3 causal LM's `config.json` text (`path` names it in messages), resolved and checked.
+    pub fn qwen3_from_json(text: &str, path: &Path) -> Result<Self> {
+        let mut cfg: TextConfig = parse_json(text, path)?;
+        cfg.resolve(RopeFamily::Qwen3, path, "")?;
+        Ok(cfg)
+    }
+
+    /// Resolves the RoPE keys for the config class `family` (see [`crate::rope_config`]) and
+    /// checks the rest ([`TextConfig::validate`]). `prefix` names the section in messages.
+    pub fn resolve(&mut self, family: RopeFamily, path: &Path, prefix: &str) -> Result<()> {
+        self.validate(path, prefix)?;
+        let keys = RopeKeys {
+            rope_theta: self.rope_theta,
+            rope_scaling: self.rope_scaling.as_ref(),
+            rope_parameters: self.rope_parameters.as_ref(),
+        };
+        self.rope = rope_config::resolve_text(&keys, family, self.head_dim()).map_err(|e| {
+            ModelError::Config {
+                path: path.to_owned(),
+                field: format!("{prefix}{}", e.field),
+                message: e.message,
+            }
+        })?;
+        Ok(())
+    }
+
+    /// The `transformers_version` this section was written by, if it says.
+    pub fn transformers_version(&self) -> Option<&str> {
+        self.transformers_version.as_deref()
+    }
+
     pub fn kv_heads(&self) -> i64 {
         self.num_key_value_heads.unwrap_or(self.num_attention_heads)
     }
@@ -74,12 +109,12 @@ impl TextConfig {
 
     /// The multimodal RoPE split of the `head_dim / 2` frequencies over (t, h, w), if any.
     pub fn mrope_section(&self) -> Option<&[i64]> {
-        self.rope_scaling.as_ref()?.mrope_section.as_deref()
+        self.rope.mrope_section.as_ref().map(|s| &s[..])
     }
 
-    /// Checks what serde cannot: divisibility, supported RoPE type and activation. `prefix`
-    /// names the config section in messages (`text_config.`).
-    pub fn validate(&self, path: &Path, prefix: &str) -> Result<()> {
+    /// Checks what serde cannot: divisibility and activation. `prefix` names the config
+    /// section in messages (`text_config.`).
+    fn validate(&self, path: &Path, prefix: &str) -> Result<()> {
         let err = |field: &str, message: String| ModelError::Config {
             path: path.to_owned(),
             field: format!("{prefix}{field}"),
@@ -116,35 +151,6 @@ impl TextConfig {
                 "hidden_act",
                 format!("unsupported activation `{}`", self.hidden_act),
             ));
-        }
-        if let Some(scaling) = &self.rope_scaling {
-            match scaling.rope_type.as_deref() {
-                None | Some("default") | Some("mrope") => {}
-                Some(other) => {
-                    return Err(err(
-                        "rope_scaling.rope_type",
-                        format!("unsupported RoPE type `{other}` (only default/mrope)"),
-                    ))
-                }
-            }
-            if let Some(section) = &scaling.mrope_section {
-                let sum: i64 = section.iter().sum();
-                if section.len() != 3 || sum != self.head_dim() / 2 {
-                    return Err(err(
-                        "rope_scaling.mrope_section",
-                        format!(
-                            "{section:?} must have 3 entries summing to head_dim/2 = {}",
-                            self.head_dim() / 2
-                        ),
-                    ));
-                }
-                if scaling.mrope_interleaved == Some(false) {
-                    return Err(err(
-                        "rope_scaling.mrope_interleaved",
-                        "only interleaved M-RoPE (Qwen3-VL) is supported".into(),
-                    ));
-                }
-            }
         }
         Ok(())
     }

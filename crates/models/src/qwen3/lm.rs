@@ -3,7 +3,7 @@
 //! frozen auxiliary decoder: it reads prefix vectors + embedded CoT tokens.
 
 use super::{KvCache, LmHead, TextConfig, TextModel};
-use crate::checkpoint::{read_json, Weights};
+use crate::checkpoint::{read_text, Weights};
 use crate::{ModelError, Result};
 use std::path::Path;
 use tch::nn::VarStore;
@@ -30,9 +30,7 @@ impl Qwen3Lm {
     /// Reads `config.json` of a Qwen3 checkpoint directory.
     pub fn read_config(dir: &Path) -> Result<TextConfig> {
         let path = dir.join("config.json");
-        let cfg: TextConfig = read_json(&path)?;
-        cfg.validate(&path, "")?;
-        Ok(cfg)
+        TextConfig::qwen3_from_json(&read_text(&path)?, &path)
     }
 
     /// Loads a Hugging Face Qwen3 checkpoint directory into a fresh VarStore on `device`, with

@@ -7,7 +7,7 @@ mod config;
 mod lm;
 
 pub use cache::KvCache;
-pub use config::{RopeScaling, TextConfig};
+pub use config::TextConfig;
 pub use lm::Qwen3Lm;
 
 use crate::nn::{self, Activation, Embedding, GatedMlp, Linear, RmsNorm};
@@ -33,7 +33,13 @@ impl TextRotary {
         let exponent = Tensor::f_arange_start_step(0, dim, 2, (Kind::Int64, device))?
             .f_to_kind(Kind::Float)?
             .f_div_scalar(dim as f64)?;
-        let inv_freq = Tensor::f_pow_scalar(cfg.rope_theta, &exponent)?.f_reciprocal()?;
+        if !(cfg.rope.theta.is_finite() && cfg.rope.theta > 0.0) {
+            return Err(ModelError::input(format!(
+                "text RoPE θ {} is not a positive number (config not resolved?)",
+                cfg.rope.theta
+            )));
+        }
+        let inv_freq = Tensor::f_pow_scalar(cfg.rope.theta, &exponent)?.f_reciprocal()?;
         let axis_of_freq = match cfg.mrope_section() {
             None => None,
             Some(section) => {

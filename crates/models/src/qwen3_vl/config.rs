@@ -1,9 +1,10 @@
 //! `config.json` of a Qwen3-VL checkpoint (`Qwen3VLConfig`): text and vision sub-configs and the
 //! special token ids.
 
-use crate::checkpoint::read_json;
+use crate::checkpoint::{parse_json, read_text};
 use crate::nn::Activation;
 use crate::qwen3::TextConfig;
+use crate::rope_config::{self, RopeFamily, RopeKeys, RopeParams};
 use crate::{ModelError, Result};
 use serde::Deserialize;
 use std::path::Path;
@@ -27,6 +28,20 @@ pub struct VisionConfig {
     pub deepstack_visual_indexes: Vec<i64>,
     #[serde(default = "gelu_tanh")]
     pub hidden_act: String,
+    /// RoPE keys as written (4.x files have none; 5.x `rope_parameters: {rope_type: axial, ..}`).
+    #[serde(default)]
+    rope_theta: Option<f64>,
+    #[serde(default)]
+    rope_parameters: Option<RopeParams>,
+    #[serde(default)]
+    rope_scaling: Option<RopeParams>,
+    /// θ of the 2-D rotary, resolved by [`Qwen3VlConfig::from_json`].
+    #[serde(skip, default = "unresolved_theta")]
+    pub rope_theta_resolved: f64,
+}
+
+fn unresolved_theta() -> f64 {
+    f64::NAN
 }
 
 fn three() -> i64 {
@@ -81,11 +96,38 @@ pub struct Qwen3VlConfig {
     pub vision_end_token_id: i64,
     #[serde(default)]
     pub tie_word_embeddings: Option<bool>,
+    /// Which transformers wrote the file: decides the RoPE default where the file has none.
+    #[serde(default)]
+    pub transformers_version: Option<String>,
 }
 
 impl Qwen3VlConfig {
     pub fn from_file(path: &Path) -> Result<Self> {
-        let cfg: Self = read_json(path)?;
+        Self::from_json(&read_text(path)?, path)
+    }
+
+    /// Parses a `config.json` text (4.x or 5.x layout; `path` names it in messages), resolves
+    /// the RoPE settings of both towers and checks the whole.
+    pub fn from_json(text: &str, path: &Path) -> Result<Self> {
+        let mut cfg: Self = parse_json(text, path)?;
+        let writer_major = rope_config::writer_major(cfg.transformers_version.as_deref());
+        cfg.text_config.resolve(
+            RopeFamily::Qwen3VlText { writer_major },
+            path,
+            "text_config.",
+        )?;
+        let v = &mut cfg.vision_config;
+        let keys = RopeKeys {
+            rope_theta: v.rope_theta,
+            rope_scaling: v.rope_scaling.as_ref(),
+            rope_parameters: v.rope_parameters.as_ref(),
+        };
+        v.rope_theta_resolved =
+            rope_config::resolve_vision(&keys).map_err(|e| ModelError::Config {
+                path: path.to_owned(),
+                field: format!("vision_config.{}", e.field),
+                message: e.message,
+            })?;
         cfg.validate(path)?;
         Ok(cfg)
     }
@@ -99,8 +141,9 @@ impl Qwen3VlConfig {
             .unwrap_or(false)
     }
 
-    pub fn validate(&self, path: &Path) -> Result<()> {
-        self.text_config.validate(path, "text_config.")?;
+    /// Checks the vision section and how the towers fit together (the text section is
+    /// checked when it is resolved).
+    fn validate(&self, path: &Path) -> Result<()> {
         let v = &self.vision_config;
         let err = |field: &str, message: String| ModelError::Config {
             path: path.to_owned(),

@@ -209,7 +209,13 @@ impl VisionModel {
         let rotary_dim = cfg.head_dim() / 2;
         let exponent = Tensor::f_arange_start_step(0, rotary_dim, 2, (Kind::Float, p.device()))?
             .f_div_scalar(rotary_dim as f64)?;
-        let rotary_inv_freq = Tensor::f_pow_scalar(10000.0, &exponent)?.f_reciprocal()?;
+        let theta = cfg.rope_theta_resolved;
+        if !(theta.is_finite() && theta > 0.0) {
+            return Err(ModelError::input(format!(
+                "vision RoPE θ {theta} is not a positive number (config not resolved?)"
+            )));
+        }
+        let rotary_inv_freq = Tensor::f_pow_scalar(theta, &exponent)?.f_reciprocal()?;
         Ok(Self {
             patch_embed: PatchEmbed::new(&p / "patch_embed" / "proj", cfg)?,
             pos_embed: Embedding::new(

@@ -3,11 +3,20 @@
 
 use models::checkpoint::read_safetensors;
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use tch::{Kind, Tensor};
 
 pub fn fixtures() -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../fixtures"))
+}
+
+/// The two config layouts' tiny checkpoints and goldens, each written by its own transformers
+/// (`python/goldens/make_goldens.py` run in each goldens venv): (label, fixture root).
+pub fn layouts() -> [(&'static str, PathBuf); 2] {
+    [
+        ("transformers 4.57.6", fixtures()),
+        ("transformers 5.27.1", fixtures().join("tf5")),
+    ]
 }
 
 pub struct Golden {
@@ -17,9 +26,12 @@ pub struct Golden {
 
 impl Golden {
     pub fn load(case: &str) -> Self {
-        let path = fixtures()
-            .join("goldens")
-            .join(format!("{case}.safetensors"));
+        Self::load_in(&fixtures(), case)
+    }
+
+    /// A golden case of the layout whose fixtures live under `root`.
+    pub fn load_in(root: &Path, case: &str) -> Self {
+        let path = root.join("goldens").join(format!("{case}.safetensors"));
         let tensors = read_safetensors(&path).unwrap_or_else(|e| panic!("golden {case}: {e}"));
         Self {
             name: case.to_owned(),
@@ -79,5 +91,5 @@ pub fn rel_diff(a: &Tensor, b: &Tensor) -> f64 {
     max_abs_diff(a, b) / scale
 }
 
-/// Parity tolerance in f32 for hidden states and logits (the bound).
+/// Parity tolerance in f32 for hidden states and logits.
 pub const TOL: f64 = 1e-4;
