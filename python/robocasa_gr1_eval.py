@@ -366,7 +366,7 @@ def evaluate(client: StarVlaClient, args) -> int:
         import robocasa.utils.gym_utils  # noqa: F401  (registers the gr1_unified/* ids)
     except ImportError as e:
         raise SystemExit(
-            f"error: RoboCasa GR1 tabletop environments are not installed ({e}); see the README, "
+            f"error: RoboCasa GR1 tabletop environments are not installed ({e}); see docs/serving.md, "
             "or use --dry-run"
         ) from None
     results = []
