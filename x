@@ -14,13 +14,36 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 torch_version="2.11.0"
 
+# torch's version (without any +local suffix) and its lib directory, one a line, read from the
+# installed distribution's metadata and import spec: importing torch only to ask would print its
+# "Failed to initialize NumPy" warning in a venv without numpy. Nothing printed when the Python
+# has no torch; Python's own errors (a missing interpreter) still reach stderr.
+torch_query() {
+  "$1" -c '
+import importlib.metadata, importlib.util, os
+try:
+    version = importlib.metadata.version("torch")
+except importlib.metadata.PackageNotFoundError:
+    raise SystemExit(0)
+spec = importlib.util.find_spec("torch")
+print(version.split("+")[0])
+print(os.path.join(os.path.dirname(spec.origin), "lib") if spec and spec.origin else "")
+'
+}
+
+torch_version_of() {
+  torch_query "$1" | sed -n 1p
+}
+
 python_with_torch() {
   if [[ -n "${DUALCOT_PYTHON:-}" ]]; then
     echo "$DUALCOT_PYTHON"
     return
   fi
   local venv="$root/.venv"
-  if ! "$venv/bin/python" -c "import torch, sys; sys.exit(torch.__version__.split('+')[0] != '$torch_version')" 2>/dev/null; then
+  local found=""
+  [[ -x "$venv/bin/python" ]] && found="$(torch_version_of "$venv/bin/python")"
+  if [[ "$found" != "$torch_version" ]]; then
     echo "x: installing torch==$torch_version into $venv (one time, ~4.6 GB)" >&2
     # pip needs the installed size plus room to unpack the wheels; say so before it fails half-way.
     local free_gb
@@ -51,14 +74,18 @@ setup_env() {
   ensure_ffmpeg
   local py
   py="$(python_with_torch)"
-  local found
-  found="$("$py" -c 'import torch; print(torch.__version__.split("+")[0])' 2>/dev/null || true)"
+  local info found torch_lib
+  info="$(torch_query "$py" || true)"
+  found="$(sed -n 1p <<<"$info")"
+  torch_lib="$(sed -n 2p <<<"$info")"
   if [[ "$found" != "$torch_version" ]]; then
     echo "x: $py has torch '${found:-none}', dualcot's tch 0.24 needs torch $torch_version" >&2
     exit 1
   fi
-  local torch_lib
-  torch_lib="$("$py" -c 'import os, torch; print(os.path.join(os.path.dirname(torch.__file__), "lib"))')"
+  if [[ ! -d "$torch_lib" ]]; then
+    echo "x: $py has torch $found but its library directory '${torch_lib}' does not exist" >&2
+    exit 1
+  fi
   export LIBTORCH_USE_PYTORCH=1
   export PYTHON_SYS_EXECUTABLE="$py"
   export PATH="$(dirname "$py"):$PATH"
