@@ -9,12 +9,8 @@ use std::time::Duration;
 
 #[test]
 fn served_checkpoint_answers_the_real_openpi_client() {
-    let python = match openpi_venv::venv_python() {
-        Ok(p) => p,
-        Err(why) => {
-            println!("SKIP: {why}");
-            return;
-        }
+    let Some(python) = testkit::require(openpi_venv::venv_python()) else {
+        return;
     };
     let out = common::train_tiny_checkpoint("serve-ckpt");
 

@@ -19,6 +19,7 @@ const WRIST: &str = "observation.images.wrist_image";
 const STATE: &str = "observation.state";
 const ACTION: &str = "action";
 const COT: &str = "cot";
+const FFMPEG: &str = "the FFmpeg tools (ffmpeg and ffprobe, or $DUALCOT_FFMPEG / $DUALCOT_FFPROBE)";
 
 fn scratch(name: &str) -> PathBuf {
     let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(name);
@@ -214,8 +215,7 @@ fn v30_round_trip_with_png_cameras_is_exact() {
 
 #[test]
 fn v30_round_trip_with_av1_video_cameras() {
-    if !video::ffmpeg_available() {
-        eprintln!("SKIP: ffmpeg not installed");
+    if !testkit::require_that(video::ffmpeg_available(), FFMPEG) {
         return;
     }
     let root = scratch("v30-video");
@@ -347,8 +347,7 @@ fn write_v21(root: &Path, eps: &[Episode]) {
 
 #[test]
 fn v21_with_av1_and_h264_videos_reads_at_the_right_timestamps() {
-    if !video::ffmpeg_available() {
-        eprintln!("SKIP: ffmpeg not installed");
+    if !testkit::require_that(video::ffmpeg_available(), FFMPEG) {
         return;
     }
     let root = scratch("v21");
@@ -683,7 +682,7 @@ fn corrupt_inputs_are_errors_that_name_the_problem() {
     assert!(e.contains("observation.images.top"), "{e}");
 
     // a missing video file
-    if video::ffmpeg_available() {
+    if testkit::require_that(video::ffmpeg_available(), FFMPEG) {
         let root = scratch("bad-video");
         write_dataset(&root, "video", WriterOptions::default());
         let mp4 = root.join(format!("videos/{WRIST}/chunk-000/file-000.mp4"));

@@ -1,6 +1,7 @@
 //! mp4 encode / probe / decode through the FFmpeg CLI (`data::video`).
 //!
-//! Every test skips (prints "SKIP: ffmpeg not installed") when `ffmpeg_available()` is false.
+//! Without FFmpeg every test prints `SKIP: …` and passes, or fails under `DUALCOT_REQUIRE_ALL`
+//! (`testkit`).
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -12,14 +13,12 @@ use image::{Rgb, RgbImage};
 /// Tolerance for frame times in the tests, as LeRobot's `tolerance_s`.
 const TOL: f64 = 1e-4;
 
+#[track_caller]
 fn skip() -> bool {
-    if ffmpeg_available() {
-        false
-    } else {
-        println!("SKIP: ffmpeg not installed");
-        true
-    }
+    !testkit::require_that(ffmpeg_available(), FFMPEG)
 }
+
+const FFMPEG: &str = "the FFmpeg tools (ffmpeg and ffprobe, or $DUALCOT_FFMPEG / $DUALCOT_FFPROBE)";
 
 /// A fresh directory under the system temp dir, removed on drop.
 struct TempDir(PathBuf);

@@ -1,7 +1,8 @@
 //! Runs the real openpi Python client (`openpi-client==0.1.2` from PyPI) against the server.
 //!
 //! The venv lives in the cargo target dir (`$CARGO_TARGET_TMPDIR/openpi-client-venv`) and is
-//! reused across runs. Prints `SKIP: …` and passes only if python3 or its venv/pip is missing.
+//! reused across runs. Only if python3 or its venv/pip is missing it prints `SKIP: …` and passes,
+//! or fails under `DUALCOT_REQUIRE_ALL` (`testkit`).
 
 mod common;
 #[path = "openpi_venv.rs"]
@@ -16,12 +17,9 @@ use serve::{EchoBackend, ServerConfig};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn real_openpi_client_smoke() {
-    let python = match tokio::task::spawn_blocking(venv_python).await.unwrap() {
-        Ok(p) => p,
-        Err(why) => {
-            println!("SKIP: real openpi client test: {why}");
-            return;
-        }
+    let Some(python) = testkit::require(tokio::task::spawn_blocking(venv_python).await.unwrap())
+    else {
+        return;
     };
     let cfg = ServerConfig {
         api_key: Some("k3y".into()),

@@ -9,53 +9,16 @@ use std::time::{Duration, Instant};
 
 const PACKAGES: &[&str] = &["openpi-client==0.1.2", "numpy<2", "typing_extensions"];
 
-fn run(cmd: &mut Command) -> Result<String, String> {
-    let out = cmd.output().map_err(|e| format!("{cmd:?}: {e}"))?;
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    if out.status.success() {
-        Ok(text)
-    } else {
-        Err(format!("{cmd:?} failed ({}):\n{text}", out.status))
-    }
-}
-
-/// Returns the venv's python, creating the venv if needed. `Err` = skip reason.
+/// Returns the venv's python, creating the venv if needed. `Err` names the missing prerequisite.
 pub fn venv_python() -> Result<PathBuf, String> {
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("openpi-client-venv");
-    let python = dir.join("bin").join("python");
-    let marker = dir.join(".installed");
-    let want = PACKAGES.join(" ");
-    if std::fs::read_to_string(&marker).ok().as_deref() == Some(want.as_str()) && python.exists() {
-        return Ok(python);
+    testkit::Venv {
+        dir: Path::new(env!("CARGO_TARGET_TMPDIR")).join("openpi-client-venv"),
+        base: "python3".as_ref(),
+        borrow: Vec::new(),
+        install: PACKAGES.iter().map(|p| p.to_string()).collect(),
+        key: String::new(),
     }
-    if run(Command::new("python3").arg("--version")).is_err() {
-        return Err("python3 is not available".into());
-    }
-    let _ = std::fs::remove_dir_all(&dir);
-    run(Command::new("python3").args(["-m", "venv"]).arg(&dir))
-        .map_err(|e| format!("python3 -m venv is not available: {e}"))?;
-    if run(Command::new(&python).args(["-m", "pip", "--version"])).is_err() {
-        return Err("pip is not available in the venv".into());
-    }
-    // pip failing here (with pip present) is a real failure, not a skip.
-    let out = run(Command::new(&python)
-        .args([
-            "-m",
-            "pip",
-            "install",
-            "--quiet",
-            "--disable-pip-version-check",
-        ])
-        .args(PACKAGES));
-    if let Err(e) = out {
-        panic!("pip install {want} failed:\n{e}");
-    }
-    std::fs::write(&marker, &want).unwrap();
-    Ok(python)
+    .python()
 }
 
 /// Runs `python/clients/openpi_smoke.py` with a time limit; returns (success, combined output).

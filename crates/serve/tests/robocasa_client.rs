@@ -35,12 +35,9 @@ fn floats(v: &serde_json::Value) -> Vec<f32> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn gr1_client_packs_observations_and_actions() {
-    let python = match tokio::task::spawn_blocking(venv_python).await.unwrap() {
-        Ok(p) => p,
-        Err(why) => {
-            println!("SKIP: GR1 client dry run: {why}");
-            return;
-        }
+    let Some(python) = testkit::require(tokio::task::spawn_blocking(venv_python).await.unwrap())
+    else {
+        return;
     };
     let backend = Arc::new(EchoBackend::new(16, 29, 4));
     let cfg = ServerConfig {
