@@ -8,6 +8,7 @@
 
 use crate::serve_cmd::{server_config, CheckpointBackend};
 use anyhow::{bail, Context, Result};
+use runtime::loaded::LoadedPolicy;
 use serve::{
     ActionChunk, BackgroundServer, Client, Image, Observation, ObservationSchema, PolicyBackend,
     Value,
@@ -15,7 +16,6 @@ use serve::{
 use std::path::PathBuf;
 use std::sync::{Arc, Barrier, Mutex};
 use std::time::{Duration, Instant};
-use train::inference::LoadedPolicy;
 
 #[derive(clap::Args)]
 pub struct ServeBenchArgs {
@@ -349,7 +349,7 @@ pub fn run(args: &ServeBenchArgs) -> Result<()> {
         bail!("--requests, --repeats and --max-batch must be at least 1, --image-size at least 28");
     }
     tch::set_num_threads(args.threads);
-    let dir = train::checkpoint::resolve(&args.checkpoint)?;
+    let dir = runtime::checkpoint::resolve(&args.checkpoint)?;
     let loaded = LoadedPolicy::load(&dir, tch::Device::Cpu)?;
     let base = server_config(&loaded.inputs, &[])?;
     let obs = observation(args.image_size, &base.schema);

@@ -421,7 +421,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     let both_checkpoint = results
         .iter()
         .any(|(m, _)| *m == CotMode::Both)
-        .then(|| train::checkpoint::resolve(&both_dir))
+        .then(|| runtime::checkpoint::resolve(&both_dir))
         .transpose()?;
     next("evaluating the scripted expert and a random policy".into());
     let expert = sim::evaluate(sim::make_policy("expert", eval.seed)?.as_mut(), &eval)?;

@@ -3,11 +3,11 @@
 //! comes from the checkpoint: one image key per camera it was trained on, its state key.
 
 use anyhow::{bail, Result};
+use runtime::loaded::{ActInput, LoadedPolicy};
+use runtime::schema::{client_key, InputSchema};
 use serve::{ActionChunk, Observation, ObservationSchema, PolicyBackend, ServerConfig};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
-use train::inference::{ActInput, LoadedPolicy};
-use train::input_schema::{client_key, InputSchema};
 
 #[derive(clap::Args)]
 pub struct ServeArgs {
@@ -123,7 +123,7 @@ impl PolicyBackend for CheckpointBackend {
 
 pub fn run(args: &ServeArgs) -> Result<()> {
     let device = models::pipeline::parse_device(&args.device)?;
-    let dir = train::checkpoint::resolve(&args.checkpoint)?;
+    let dir = runtime::checkpoint::resolve(&args.checkpoint)?;
     let loaded = LoadedPolicy::load(&dir, device)?;
     let (horizon, action_dim) = (
         loaded.policy.config.horizon as usize,

@@ -2,10 +2,10 @@
 //! proprio of the simulator in, the unnormalised action chunk out.
 
 use anyhow::Result;
+use runtime::loaded::{ActInput, LoadedPolicy};
 use sim::render::RgbImage as SimRgb;
 use sim::{Observation, Policy, SimError};
 use std::path::Path;
-use train::inference::{ActInput, LoadedPolicy};
 
 pub struct CheckpointPolicy {
     loaded: LoadedPolicy,
@@ -15,7 +15,7 @@ pub struct CheckpointPolicy {
 
 impl CheckpointPolicy {
     pub fn load(dir: &Path) -> Result<Self> {
-        let ckpt = train::checkpoint::resolve(dir)?;
+        let ckpt = runtime::checkpoint::resolve(dir)?;
         let loaded = LoadedPolicy::load(&ckpt, tch::Device::Cpu)?;
         let cameras = loaded
             .inputs
@@ -29,7 +29,7 @@ impl CheckpointPolicy {
 
 /// The embedded benchmark's two cameras. `sim record` writes them as the dataset features
 /// `observation.images.image` (agent view) and `observation.images.wrist_image`; a client sends
-/// them under those keys' openpi names (`train::input_schema::client_key`).
+/// them under those keys' openpi names (`runtime::schema::client_key`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SimCamera {
     Agent,
@@ -47,7 +47,7 @@ impl SimCamera {
     }
 
     pub fn of_client_key(key: &str) -> Result<Self> {
-        Self::find(key, train::input_schema::client_key)
+        Self::find(key, runtime::schema::client_key)
     }
 
     fn find(key: &str, name: impl Fn(&str) -> String) -> Result<Self> {

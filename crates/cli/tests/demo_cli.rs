@@ -91,7 +91,7 @@ fn check_json(stdout: &str, modes: &[&str]) {
     assert!(json["wall_seconds"].as_f64().unwrap() > 0.0);
     let ckpt = std::path::PathBuf::from(json["checkpoint"].as_str().expect("checkpoint"));
     assert!(
-        ckpt.join(train::checkpoint::POLICY_WEIGHTS).is_file(),
+        ckpt.join(runtime::layout::POLICY_WEIGHTS).is_file(),
         "no policy weights in the checkpoint {}",
         ckpt.display()
     );

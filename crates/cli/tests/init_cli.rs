@@ -4,11 +4,11 @@
 mod common;
 
 use common::{dualcot, tmp};
+use runtime::loaded::LoadedPolicy;
 use std::io::{Read, Write};
 use std::net::TcpStream;
 use std::path::Path;
 use std::time::Duration;
-use train::inference::LoadedPolicy;
 
 fn init(out: &Path, schema: &str, seed: u64) {
     let o = dualcot()
@@ -39,7 +39,7 @@ fn init_checkpoints_load_and_act_for_both_schemas() {
             assert!(dir.join(f).is_file(), "{schema}: {f}");
         }
         // the same directory a training output resolves to
-        assert_eq!(train::checkpoint::resolve(&dir).unwrap(), dir);
+        assert_eq!(runtime::checkpoint::resolve(&dir).unwrap(), dir);
         let loaded = LoadedPolicy::load(&dir, tch::Device::Cpu).unwrap();
         let images = [0u8, 90].map(|shade| {
             image::RgbImage::from_fn(side, side, |x, y| image::Rgb([x as u8, y as u8, shade]))

@@ -79,8 +79,8 @@ fn strings(v: Option<&Value>) -> Vec<String> {
 
 #[test]
 fn the_checkpoint_records_its_inputs() {
-    let dir = train::checkpoint::resolve(&one_camera_checkpoint()).unwrap();
-    let text = std::fs::read_to_string(dir.join(train::checkpoint::POLICY_CONFIG)).unwrap();
+    let dir = runtime::checkpoint::resolve(&one_camera_checkpoint()).unwrap();
+    let text = std::fs::read_to_string(dir.join(runtime::layout::POLICY_CONFIG)).unwrap();
     let config: serde_json::Value = serde_json::from_str(&text).unwrap();
     assert_eq!(
         config["inputs"],
@@ -162,8 +162,8 @@ fn image_key_renames_a_trained_camera() {
 
 #[test]
 fn the_loaded_policy_refuses_a_second_image() {
-    let dir = train::checkpoint::resolve(&one_camera_checkpoint()).unwrap();
-    let loaded = train::inference::LoadedPolicy::load(&dir, tch::Device::Cpu).unwrap();
+    let dir = runtime::checkpoint::resolve(&one_camera_checkpoint()).unwrap();
+    let loaded = runtime::loaded::LoadedPolicy::load(&dir, tch::Device::Cpu).unwrap();
     let img = image::RgbImage::from_pixel(64, 64, image::Rgb([30, 60, 90]));
     let state = [0.0f32; 8];
     let chunk = loaded

@@ -176,8 +176,8 @@ fn no_server_is_a_clear_error() {
 /// each comparison reseeds; the batch-mate changes the padded length, hence a float tolerance.
 #[test]
 fn batched_inference_keeps_samples_independent() {
-    use train::inference::{ActInput, LoadedPolicy};
-    let dir = train::checkpoint::resolve(&checkpoint()).unwrap();
+    use runtime::loaded::{ActInput, LoadedPolicy};
+    let dir = runtime::checkpoint::resolve(&checkpoint()).unwrap();
     let policy = LoadedPolicy::load(&dir, tch::Device::Cpu).unwrap();
     let frames = |seed: u8| -> Vec<image::RgbImage> {
         (0..2u8)

@@ -333,7 +333,7 @@ fn a_minutes_budget_plans_the_total_so_the_decay_ends_at_the_floor_and_a_resume_
     let newest = ckpt.list().unwrap().pop().unwrap();
     assert_eq!(newest.0, total);
     let state: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(newest.1.join(train::checkpoint::TRAINER_STATE)).unwrap(),
+        &std::fs::read_to_string(newest.1.join(runtime::layout::TRAINER_STATE)).unwrap(),
     )
     .unwrap();
     assert_eq!(state["extra"]["budget_total_steps"].as_u64(), Some(total));

@@ -1,4 +1,5 @@
-//! Training checkpoints: `<out>/checkpoints/step-NNNNNNNN/` holding the trainable policy weights
+//! Writing and restoring training checkpoints, in the layout [`runtime::layout`] names:
+//! `<out>/checkpoints/step-NNNNNNNN/` holding the trainable policy weights
 //! (`policy.safetensors`, no teacher or aux-LM weights), `policy_config.json`,
 //! `optimizer.safetensors` (AdamW moments) and `trainer_state.json` (step, extra state). With an
 //! EMA of the weights, `policy.safetensors` holds the average (what inference acts with) and
@@ -10,15 +11,11 @@ use crate::ema::Ema;
 use crate::optim::AdamW;
 use crate::{Result, TrainError};
 use models::checkpoint::{read_safetensors, save_safetensors, write_atomic, Weights};
+use runtime::layout::{
+    self, OPTIMIZER, POLICY_CONFIG, POLICY_WEIGHTS, TRAINER_STATE, TRAIN_WEIGHTS,
+};
 use std::path::{Path, PathBuf};
 use tch::nn::VarStore;
-
-pub const POLICY_WEIGHTS: &str = "policy.safetensors";
-pub const POLICY_CONFIG: &str = "policy_config.json";
-pub const OPTIMIZER: &str = "optimizer.safetensors";
-/// The raw trained weights, written only when `policy.safetensors` holds their EMA.
-pub const TRAIN_WEIGHTS: &str = "train_weights.safetensors";
-pub const TRAINER_STATE: &str = "trainer_state.json";
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TrainerState {
@@ -36,13 +33,13 @@ pub struct Checkpointer {
 impl Checkpointer {
     pub fn new(out: &Path, keep: usize) -> Self {
         Self {
-            dir: out.join("checkpoints"),
+            dir: layout::checkpoints_dir(out),
             keep: keep.max(1),
         }
     }
 
     pub fn dir_for(&self, step: u64) -> PathBuf {
-        self.dir.join(format!("step-{step:08}"))
+        self.dir.join(layout::step_dir_name(step))
     }
 
     /// Writes one checkpoint; returns its directory.
@@ -68,7 +65,9 @@ impl Checkpointer {
         extra: &[(&str, &[u8])],
     ) -> Result<PathBuf> {
         let final_dir = self.dir_for(state.step);
-        let tmp = self.dir.join(format!("step-{:08}.tmp", state.step));
+        let tmp = self
+            .dir
+            .join(format!("{}.tmp", layout::step_dir_name(state.step)));
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
         write_checkpoint_files(&tmp, vs, config, optimizer, ema, state, extra)?;
@@ -80,26 +79,7 @@ impl Checkpointer {
 
     /// Finished checkpoints, oldest first.
     pub fn list(&self) -> Result<Vec<(u64, PathBuf)>> {
-        let mut out = Vec::new();
-        let entries = match std::fs::read_dir(&self.dir) {
-            Ok(e) => e,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(out),
-            Err(e) => return Err(TrainError::io(&self.dir, e)),
-        };
-        for entry in entries {
-            let path = entry.map_err(|e| TrainError::io(&self.dir, e))?.path();
-            let name = path.file_name().and_then(|n| n.to_str()).unwrap_or("");
-            if let Some(step) = name
-                .strip_prefix("step-")
-                .and_then(|s| s.parse::<u64>().ok())
-            {
-                if path.join(TRAINER_STATE).is_file() {
-                    out.push((step, path));
-                }
-            }
-        }
-        out.sort();
-        Ok(out)
+        Ok(runtime::checkpoint::finished(&self.dir)?)
     }
 
     pub fn latest(&self) -> Result<Option<PathBuf>> {
@@ -213,35 +193,4 @@ pub fn restore(
             message: e.to_string(),
         })?;
     Ok(state)
-}
-
-/// A checkpoint directory itself, or a training output directory's newest checkpoint.
-pub fn resolve(dir: &Path) -> Result<PathBuf> {
-    if dir.join(POLICY_WEIGHTS).is_file() {
-        return Ok(dir.to_owned());
-    }
-    Checkpointer::new(dir, 1)
-        .latest()?
-        .ok_or_else(|| TrainError::Checkpoint {
-            path: dir.to_owned(),
-            message: "neither a checkpoint nor a training output directory with checkpoints".into(),
-        })
-}
-
-/// Refuses a checkpoint whose action head was written by another head version
-/// ([`policy::action_head::HEAD_VERSION`]): its weights would load and compute another function.
-pub fn check_head_version(dir: &Path) -> Result<()> {
-    let path = dir.join(POLICY_CONFIG);
-    let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
-    let config: serde_json::Value =
-        serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
-            path: path.clone(),
-            message: e.to_string(),
-        })?;
-    policy::action_head::DitConfig::check_version(&config["policy"]["dit"]).map_err(|e| {
-        TrainError::Checkpoint {
-            path,
-            message: e.to_string(),
-        }
-    })
 }

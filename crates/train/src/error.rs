@@ -16,6 +16,8 @@ pub enum TrainError {
         message: String,
     },
     #[error(transparent)]
+    Runtime(#[from] runtime::RuntimeError),
+    #[error(transparent)]
     Model(#[from] models::ModelError),
     #[error(transparent)]
     Policy(#[from] policy::PolicyError),

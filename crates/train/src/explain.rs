@@ -6,12 +6,13 @@
 
 use crate::cot_match::{CotSummary, CotTally, FrameCot};
 use crate::frames::{run_config, Frame, FrameSchema};
-use crate::inference::{ActInput, LoadedPolicy, TOKENIZER};
 use crate::probe::{pool_depth, DepthProbe, ProbeScores, ProbeSet};
 use crate::{Result, TrainError};
 use models::prompt::Tokenizer;
 use policy::linguistic_cot::AuxDecoder;
 use policy::Observation;
+use runtime::layout::TOKENIZER;
+use runtime::loaded::{ActInput, LoadedPolicy};
 use std::path::{Path, PathBuf};
 use tch::{Device, Kind, Tensor};
 
@@ -68,7 +69,7 @@ fn input(message: impl Into<String>) -> TrainError {
 impl Explainer {
     /// Loads the policy of a checkpoint directory (or a training output's newest checkpoint).
     pub fn load(dir: &Path, device: Device) -> Result<Self> {
-        let checkpoint = crate::checkpoint::resolve(dir)?;
+        let checkpoint = runtime::checkpoint::resolve(dir)?;
         Ok(Self {
             loaded: LoadedPolicy::load(&checkpoint, device)?,
             schema: FrameSchema::of_checkpoint(&checkpoint)?,
@@ -186,11 +187,11 @@ impl Explainer {
                 f.images.len()
             )));
         }
-        self.loaded.observation(&ActInput {
+        Ok(self.loaded.observation(&ActInput {
             images: &f.images,
             instruction: &f.instruction,
             state: None,
-        })
+        })?)
     }
 
     /// Frozen H_vis `[N, M, d]` (CPU, f32) of the frames, batched; no graph.

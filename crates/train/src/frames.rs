@@ -54,7 +54,7 @@ impl FrameSchema {
 
 /// The parsed `policy_config.json` of a checkpoint directory.
 pub fn run_config(ckpt: &Path) -> Result<serde_json::Value> {
-    let path = ckpt.join(crate::checkpoint::POLICY_CONFIG);
+    let path = ckpt.join(runtime::layout::POLICY_CONFIG);
     let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
     serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
         path: path.clone(),

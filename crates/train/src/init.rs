@@ -5,10 +5,7 @@
 //! starVLA checkpoint instead (`--starvla-head`).
 
 use crate::checkpoint::{write_checkpoint_files, TrainerState};
-use crate::inference::{PREPROCESSOR, TOKENIZER, VLM_CONFIG};
-use crate::input_schema::InputSchema;
 use crate::optim::{AdamW, AdamWConfig};
-use crate::run::NORMALIZATION_FILE;
 use crate::starvla_head::StarVlaHead;
 use crate::step::policy_parameters;
 use crate::{Result, TrainError};
@@ -18,6 +15,8 @@ use models::qwen3_vl::Qwen3VlConfig;
 use policy::action_head::DitConfig;
 use policy::sequence::PromptTokens;
 use policy::{CotMode, DualCotPolicy, PolicyConfig};
+use runtime::layout::{NORMALIZATION, PREPROCESSOR, TOKENIZER, VLM_CONFIG};
+use runtime::schema::InputSchema;
 use std::path::{Path, PathBuf};
 use tch::Device;
 
@@ -220,7 +219,7 @@ fn write_into(dir: &Path, spec: &InitSpec) -> Result<()> {
     if let Some(d) = policy.config.state_dim {
         norm.insert(STATE, &identity(d as usize)?);
     }
-    norm.save(dir.join(NORMALIZATION_FILE))
+    norm.save(dir.join(NORMALIZATION))
         .map_err(|e| TrainError::Input(e.to_string()))?;
     let (cameras, side) = spec.schema.cameras();
     let state_key = policy.config.state_dim.map(|_| STATE);

@@ -1,9 +1,9 @@
 //! Training DualCoT-VLA: AdamW with parameter groups and checkpointable state ([`optim`]; on
 //! CPU its elementwise work runs as fused loops over the raw f32 values, [`fused_cpu`]),
 //! warmup + cosine schedule ([`schedule`]), an EMA of the weights ([`ema`]), atomic checkpoints
-//! with exact resume ([`checkpoint`]), dataset samples to policy inputs ([`batch`]), random
-//! checkpoints for tests and serving ([`init`]; with a starVLA action head, [`starvla_head`]), what a checkpoint takes in ([`input_schema`]), JSONL metrics ([`metrics`]) and
-//! their PNG plots ([`plots`]), the teacher-feature cache ([`teacher_cache`]), the step itself
+//! with exact resume ([`checkpoint`], in the layout of [`runtime::layout`]), dataset samples to
+//! policy inputs ([`batch`]), random checkpoints for tests and serving ([`init`]; with a starVLA
+//! action head, [`starvla_head`]), JSONL metrics ([`metrics`]) and their PNG plots ([`plots`]), the teacher-feature cache ([`teacher_cache`]), the step itself
 //! ([`step`]) and its data-parallel replicas on CPU threads ([`replicas`]). Inspection: the
 //! depth probe on H_vis ([`probe`]), decoded-CoT scoring ([`cot_match`]), checkpoint frames
 //! ([`frames`]), [`explain`] and its PNG panels ([`panel`]).
@@ -20,9 +20,7 @@ pub mod error;
 pub mod explain;
 pub mod frames;
 pub mod fused_cpu;
-pub mod inference;
 pub mod init;
-pub mod input_schema;
 pub mod metrics;
 pub mod optim;
 pub mod panel;

@@ -9,7 +9,6 @@ use crate::budget::StepBudget;
 use crate::checkpoint::{restore, Checkpointer, TrainerState};
 use crate::config::{TeacherSection, TrainConfig};
 use crate::ema::Ema;
-use crate::input_schema::InputSchema;
 use crate::metrics::MetricsLog;
 use crate::optim::{AdamW, AdamWConfig, GroupConfig};
 use crate::replicas::Replicas;
@@ -29,11 +28,12 @@ use policy::linguistic_cot::AuxDecoder;
 use policy::sequence::PromptTokens;
 use policy::visual_cot::DepthPatchTeacher;
 use policy::{CotMode, DualCotPolicy, PolicyConfig};
+use runtime::layout::{NORMALIZATION, PREPROCESSOR, TOKENIZER, VLM_CONFIG};
+use runtime::schema::InputSchema;
 use std::path::PathBuf;
 use std::time::Instant;
 use tch::{Device, Kind};
 
-pub const NORMALIZATION_FILE: &str = "normalization.json";
 pub const RUN_CONFIG_FILE: &str = "train_config.json";
 pub const METRICS_FILE: &str = "metrics.jsonl";
 
@@ -61,7 +61,7 @@ fn keep_checkpoint_scaling(
     action: &mut Normalizer,
     state: Option<&mut Normalizer>,
 ) -> Result<Option<Vec<u8>>> {
-    let path = dir.join(NORMALIZATION_FILE);
+    let path = dir.join(NORMALIZATION);
     if !path.is_file() {
         return Ok(None);
     }
@@ -144,7 +144,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     };
     match kept_scaling {
         // byte for byte: a re-serialised copy may differ in the last digit
-        Some(bytes) => models::checkpoint::write_atomic(&out.join(NORMALIZATION_FILE), &bytes)?,
+        Some(bytes) => models::checkpoint::write_atomic(&out.join(NORMALIZATION), &bytes)?,
         None => {
             let mut norm_file = NormalizationStats::default();
             norm_file.insert(cfg.data.action.clone(), &action_norm);
@@ -152,7 +152,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                 norm_file.insert(k.clone(), n);
             }
             norm_file
-                .save(out.join(NORMALIZATION_FILE))
+                .save(out.join(NORMALIZATION))
                 .map_err(|e| input(e.to_string()))?;
         }
     }
@@ -398,7 +398,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     // the latest total `optim.minutes` planned, once it has planned one
     let mut budget_total: Option<u64> = None;
     if let Some(dir) = &resume_from {
-        crate::checkpoint::check_head_version(dir)?;
+        runtime::checkpoint::check_head_version(dir)?;
         let state = restore(dir, &policy.vs, &mut opt, ema.as_mut())?;
         step = state.step;
         nan_steps = state.extra["nan_steps"].as_u64().unwrap_or(0);
@@ -445,8 +445,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         serde_json::to_string_pretty(&config_json).unwrap_or_default(),
     )
     .map_err(|e| TrainError::io(out, e))?;
-    let norm_bytes =
-        std::fs::read(out.join(NORMALIZATION_FILE)).map_err(|e| TrainError::io(out, e))?;
+    let norm_bytes = std::fs::read(out.join(NORMALIZATION)).map_err(|e| TrainError::io(out, e))?;
     // the checkpoint carries what inference needs besides weights
     let read = |name: &str| {
         let p = vlm_dir.join(name);
@@ -458,9 +457,9 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     };
     // the processor exactly as training used it
     let carried: Vec<(&str, Vec<u8>)> = vec![
-        (crate::inference::VLM_CONFIG, vlm_config),
-        (crate::inference::TOKENIZER, read("tokenizer.json")?),
-        (crate::inference::PREPROCESSOR, preprocessor_json),
+        (VLM_CONFIG, vlm_config),
+        (TOKENIZER, read("tokenizer.json")?),
+        (PREPROCESSOR, preprocessor_json),
     ];
     let mut metrics = MetricsLog::open(&out.join(METRICS_FILE))?;
 
@@ -510,7 +509,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
                 "ema_updates": ema.map_or(0, |e| e.updates),
             }),
         };
-        let mut extra: Vec<(&str, &[u8])> = vec![(NORMALIZATION_FILE, &norm_bytes)];
+        let mut extra: Vec<(&str, &[u8])> = vec![(NORMALIZATION, &norm_bytes)];
         extra.extend(carried.iter().map(|(n, b)| (*n, b.as_slice())));
         checkpointer.save_with(&policy.vs, &config_json, opt, ema, &state, &extra)
     };

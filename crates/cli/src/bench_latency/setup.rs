@@ -11,8 +11,9 @@ use models::presets;
 use policy::action_head::DitConfig;
 use policy::sequence::PromptTokens;
 use policy::{CotMode, DualCotPolicy, ImageInput, Observation, PolicyConfig};
+use runtime::layout::VLM_CONFIG;
+use runtime::loaded::{ActInput, LoadedPolicy};
 use tch::{Device, Kind, Tensor};
-use train::inference::{ActInput, LoadedPolicy, VLM_CONFIG};
 
 /// Tokens of the instruction in the random-weights observation.
 const INSTRUCTION_TOKENS: i64 = 20;
@@ -60,7 +61,7 @@ impl Setup {
                     )
                 }
                 Some(dir) => {
-                    let dir = train::checkpoint::resolve(dir)?;
+                    let dir = runtime::checkpoint::resolve(dir)?;
                     let loaded = LoadedPolicy::load(&dir, device)
                         .with_context(|| format!("loading the checkpoint {}", dir.display()))?;
                     let obs = checkpoint_observation(&loaded, args.images)?;

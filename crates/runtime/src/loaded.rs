@@ -3,10 +3,12 @@
 //! and state in, an unnormalised action chunk out. The simulator evaluator and the policy server
 //! both drive it.
 
-use crate::checkpoint::POLICY_WEIGHTS;
-use crate::input_schema::InputSchema;
-use crate::run::NORMALIZATION_FILE;
-use crate::{Result, TrainError};
+use crate::checkpoint::check_head_version;
+use crate::layout::{
+    NORMALIZATION, POLICY_CONFIG, POLICY_WEIGHTS, PREPROCESSOR, TOKENIZER, VLM_CONFIG,
+};
+use crate::schema::InputSchema;
+use crate::{Result, RuntimeError};
 use data::normalize::{NormalizationStats, Normalizer};
 use models::checkpoint::Weights;
 use models::processor::ImageProcessor;
@@ -16,11 +18,6 @@ use policy::sequence::PromptTokens;
 use policy::{DualCotPolicy, ImageInput, Observation, PolicyConfig};
 use std::path::Path;
 use tch::{Device, Tensor};
-
-/// Files a checkpoint carries so it can act on its own.
-pub const VLM_CONFIG: &str = "vlm_config.json";
-pub const TOKENIZER: &str = "tokenizer.json";
-pub const PREPROCESSOR: &str = "preprocessor_config.json";
 
 /// One observation for [`LoadedPolicy::act_batch`]: raw camera frames (any size), the
 /// instruction, and the proprio state in the dataset's units.
@@ -44,24 +41,22 @@ impl LoadedPolicy {
     pub fn load(dir: &Path, device: Device) -> Result<Self> {
         let read = |name: &str| -> Result<String> {
             let p = dir.join(name);
-            std::fs::read_to_string(&p).map_err(|e| TrainError::io(&p, e))
+            std::fs::read_to_string(&p).map_err(|e| RuntimeError::io(&p, e))
         };
         let config: serde_json::Value =
-            serde_json::from_str(&read(crate::checkpoint::POLICY_CONFIG)?).map_err(|e| {
-                TrainError::Checkpoint {
-                    path: dir.to_owned(),
-                    message: e.to_string(),
-                }
+            serde_json::from_str(&read(POLICY_CONFIG)?).map_err(|e| RuntimeError::Checkpoint {
+                path: dir.to_owned(),
+                message: e.to_string(),
             })?;
-        crate::checkpoint::check_head_version(dir)?;
+        check_head_version(dir)?;
         let pc: PolicyConfig = serde_json::from_value(config["policy"].clone()).map_err(|e| {
-            TrainError::Checkpoint {
+            RuntimeError::Checkpoint {
                 path: dir.to_owned(),
                 message: format!("policy config: {e}"),
             }
         })?;
-        let bad = |message: String| TrainError::Checkpoint {
-            path: dir.join(crate::checkpoint::POLICY_CONFIG),
+        let bad = |message: String| RuntimeError::Checkpoint {
+            path: dir.join(POLICY_CONFIG),
             message,
         };
         let inputs: InputSchema = match config.get("inputs") {
@@ -87,16 +82,16 @@ impl LoadedPolicy {
             device,
         )?;
         Weights::open(&dir.join(POLICY_WEIGHTS))?.load_into(&policy.vs, "", |_| vec![])?;
-        let stats = NormalizationStats::load(dir.join(NORMALIZATION_FILE))
-            .map_err(|e| TrainError::Input(e.to_string()))?;
+        let stats = NormalizationStats::load(dir.join(NORMALIZATION))
+            .map_err(|e| RuntimeError::Input(e.to_string()))?;
         let action = stats
             .normalizer(&inputs.action.key)
-            .map_err(|e| TrainError::Input(e.to_string()))?;
+            .map_err(|e| RuntimeError::Input(e.to_string()))?;
         let state = match &inputs.state {
             Some(s) => Some(
                 stats
                     .normalizer(&s.key)
-                    .map_err(|e| TrainError::Input(e.to_string()))?,
+                    .map_err(|e| RuntimeError::Input(e.to_string()))?,
             ),
             None => None,
         };
@@ -124,7 +119,7 @@ impl LoadedPolicy {
         }])?;
         chunks
             .pop()
-            .ok_or_else(|| TrainError::Input("the policy returned no chunk".into()))
+            .ok_or_else(|| RuntimeError::Input("the policy returned no chunk".into()))
     }
 
     /// One chunk per input from a single batched forward pass (what the policy server runs
@@ -138,7 +133,7 @@ impl LoadedPolicy {
             &self.inputs.state,
             batch.iter().position(|input| input.state.is_none()),
         ) {
-            return Err(TrainError::Input(format!(
+            return Err(RuntimeError::Input(format!(
                 "observation {i} has no state; the checkpoint was trained on `{}` ({} values)",
                 s.key, s.dim
             )));
@@ -157,7 +152,7 @@ impl LoadedPolicy {
                     .map(|step| {
                         self.action
                             .unnormalize(step)
-                            .map_err(|e| TrainError::Input(e.to_string()))
+                            .map_err(|e| RuntimeError::Input(e.to_string()))
                     })
                     .collect()
             })
@@ -183,7 +178,7 @@ impl LoadedPolicy {
         let state = match (&self.state, input.state) {
             (Some(n), Some(s)) => Some(Tensor::f_from_slice(
                 &n.normalize(s)
-                    .map_err(|e| TrainError::Input(e.to_string()))?,
+                    .map_err(|e| RuntimeError::Input(e.to_string()))?,
             )?),
             _ => None,
         };
@@ -199,7 +194,7 @@ impl LoadedPolicy {
     fn check_input(&self, input: &ActInput<'_>) -> Result<()> {
         let cameras = &self.inputs.cameras;
         if input.images.len() != cameras.len() {
-            return Err(TrainError::Input(format!(
+            return Err(RuntimeError::Input(format!(
                 "{} image(s) given; the checkpoint was trained on {} camera(s): {}",
                 input.images.len(),
                 cameras.len(),
@@ -207,13 +202,13 @@ impl LoadedPolicy {
             )));
         }
         match (&self.inputs.state, input.state) {
-            (Some(s), Some(v)) if v.len() as i64 != s.dim => Err(TrainError::Input(format!(
+            (Some(s), Some(v)) if v.len() as i64 != s.dim => Err(RuntimeError::Input(format!(
                 "state has {} values; the checkpoint was trained on `{}` with {}",
                 v.len(),
                 s.key,
                 s.dim
             ))),
-            (None, Some(v)) => Err(TrainError::Input(format!(
+            (None, Some(v)) => Err(RuntimeError::Input(format!(
                 "a state of {} values given; the checkpoint was trained without state",
                 v.len()
             ))),

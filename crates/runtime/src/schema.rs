@@ -3,7 +3,7 @@
 //! key, size and horizon. Serving and evaluation take their schema from here, never from a
 //! robot's usual layout.
 
-use crate::{Result, TrainError};
+use crate::{Result, RuntimeError};
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -41,13 +41,13 @@ impl InputSchema {
             }),
             (None, None) => None,
             (key, dim) => {
-                return Err(TrainError::Input(format!(
+                return Err(RuntimeError::Input(format!(
                     "state key {key:?} and the policy's state_dim {dim:?} disagree"
                 )))
             }
         };
         if cameras.len() as i64 != pc.cameras {
-            return Err(TrainError::Input(format!(
+            return Err(RuntimeError::Input(format!(
                 "{} camera keys for a policy of {} cameras",
                 cameras.len(),
                 pc.cameras
