@@ -1,17 +1,17 @@
 //! `dualcot explain`: what a checkpoint's CoT streams carry for one frame (decoded linguistic
 //! CoT, probe depth next to the teacher depth, as a PNG panel + markdown page), or over many
 //! held-out frames (`--eval-dataset`: CoT token accuracy / exact match, probe depth error).
-//! The work is in train::explain, train::probe and train::panel.
+//! The work is in inspect::explain, inspect::probe and inspect::panel.
 
 use anyhow::{bail, Context, Result};
 use data::dataset::LeRobotDataset;
+use inspect::explain::{Explainer, Explanation};
+use inspect::frames::{evenly_spaced, load_depth, read_frames, Frame};
+use inspect::panel::{write_page, PageInfo};
+use inspect::probe::{DepthProbe, ProbeScores};
 use models::pipeline::parse_device;
 use models::processor::load_image;
 use std::path::{Path, PathBuf};
-use train::explain::{Explainer, Explanation};
-use train::frames::{evenly_spaced, load_depth, read_frames, Frame};
-use train::panel::{write_page, PageInfo};
-use train::probe::{DepthProbe, ProbeScores};
 
 #[derive(clap::Args)]
 pub struct ExplainArgs {
@@ -107,12 +107,12 @@ fn load_probe(ex: &Explainer, args: &ExplainArgs) -> Result<Option<DepthProbe>> 
         .probe
         .clone()
         .unwrap_or_else(|| ex.checkpoint.join("depth_probe"));
-    if !dir.join(train::probe::PROBE_CONFIG).is_file() {
+    if !dir.join(inspect::probe::PROBE_CONFIG).is_file() {
         bail!(
             "no depth probe at {} ({} missing): train one with `dualcot probe train --checkpoint \
              {} --dataset DIR --out {}`, pass --probe DIR, or use --no-probe",
             dir.display(),
-            train::probe::PROBE_CONFIG,
+            inspect::probe::PROBE_CONFIG,
             ex.checkpoint.display(),
             dir.display()
         );
@@ -346,7 +346,7 @@ fn evaluate(
     let depth: Option<ProbeScores> = match (probe, &camera) {
         (Some(p), Some(_)) => {
             for f in &frames {
-                train::explain::check_frame_size(p, f)?;
+                inspect::explain::check_frame_size(p, f)?;
             }
             Some(p.evaluate(&ex.probe_set(&frames, p.config.grid, p.config.max_depth)?)?)
         }

@@ -1,13 +1,13 @@
-//! `dualcot probe train | eval`: the depth probe on a checkpoint's frozen H_vis (train::probe).
+//! `dualcot probe train | eval`: the depth probe on a checkpoint's frozen H_vis (inspect::probe).
 
 use anyhow::{bail, Context, Result};
 use data::dataset::LeRobotDataset;
+use inspect::explain::Explainer;
+use inspect::frames::{evenly_spaced, read_frames, Frame};
+use inspect::probe::{train_probe, DepthProbe, ProbeConfig, ProbeScores, ProbeTrainConfig};
 use models::pipeline::parse_device;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
-use train::explain::Explainer;
-use train::frames::{evenly_spaced, read_frames, Frame};
-use train::probe::{train_probe, DepthProbe, ProbeConfig, ProbeScores, ProbeTrainConfig};
 
 #[derive(clap::Subcommand)]
 pub enum ProbeCommand {
@@ -210,7 +210,7 @@ fn train(args: &TrainArgs) -> Result<()> {
             let eds = open(path)?;
             let frames = frames_of(&ex, &eds, &camera, args.eval_frames)?;
             for f in &frames {
-                train::explain::check_frame_size(&probe, f)?;
+                inspect::explain::check_frame_size(&probe, f)?;
             }
             Some(probe.evaluate(&ex.probe_set(&frames, grid, args.max_depth)?)?)
         }
@@ -291,7 +291,7 @@ fn eval(args: &EvalArgs) -> Result<()> {
     let camera = depth_camera(&ex, &ds, Some(&camera))?;
     let frames = frames_of(&ex, &ds, &camera, args.frames)?;
     for f in &frames {
-        train::explain::check_frame_size(&probe, f)?;
+        inspect::explain::check_frame_size(&probe, f)?;
     }
     let scores =
         probe.evaluate(&ex.probe_set(&frames, probe.config.grid, probe.config.max_depth)?)?;

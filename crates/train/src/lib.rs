@@ -3,29 +3,23 @@
 //! warmup + cosine schedule ([`schedule`]), an EMA of the weights ([`ema`]), atomic checkpoints
 //! with exact resume ([`checkpoint`], in the layout of [`runtime::layout`]), dataset samples to
 //! policy inputs ([`batch`]), random checkpoints for tests and serving ([`init`]; with a starVLA
-//! action head, [`starvla_head`]), JSONL metrics ([`metrics`]) and their PNG plots ([`plots`]), the teacher-feature cache ([`teacher_cache`]), the step itself
-//! ([`step`]) and its data-parallel replicas on CPU threads ([`replicas`]). Inspection: the
-//! depth probe on H_vis ([`probe`]), decoded-CoT scoring ([`cot_match`]), checkpoint frames
-//! ([`frames`]), [`explain`] and its PNG panels ([`panel`]).
+//! action head, [`starvla_head`]), JSONL metrics ([`metrics`]) and their PNG plots ([`plots`]),
+//! the teacher-feature cache ([`teacher_cache`]), the step itself ([`step`]) and its
+//! data-parallel replicas on CPU threads ([`replicas`]).
 
 pub mod aux_pretrain;
 pub mod batch;
 pub mod budget;
 pub mod checkpoint;
 pub mod config;
-pub mod cot_match;
 pub mod da3;
 pub mod ema;
 pub mod error;
-pub mod explain;
-pub mod frames;
 pub mod fused_cpu;
 pub mod init;
 pub mod metrics;
 pub mod optim;
-pub mod panel;
 pub mod plots;
-pub mod probe;
 pub mod replicas;
 pub mod run;
 pub mod schedule;

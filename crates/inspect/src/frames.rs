@@ -2,14 +2,14 @@
 //! cameras the checkpoint's policy reads, the teacher depth camera, the instruction and the
 //! expert's CoT of each frame, chosen evenly over a dataset. Also reads depth images from files.
 
-use crate::batch::unpack_depth;
-use crate::{Result, TrainError};
+use crate::{InspectError, Result};
 use data::cot::CotSource;
 use data::dataset::LeRobotDataset;
 use data::sample::{SampleReader, SampleSchema};
 use image::RgbImage;
 use std::path::Path;
 use tch::Tensor;
+use train::batch::unpack_depth;
 
 /// What a checkpoint's run config says about its inputs.
 #[derive(Debug, Clone, PartialEq)]
@@ -35,7 +35,7 @@ impl FrameSchema {
             })
             .unwrap_or_default();
         if cameras.is_empty() {
-            return Err(TrainError::Checkpoint {
+            return Err(InspectError::Checkpoint {
                 path: ckpt.to_owned(),
                 message: "policy_config.json names no cameras (train.data.cameras)".into(),
             });
@@ -55,8 +55,8 @@ impl FrameSchema {
 /// The parsed `policy_config.json` of a checkpoint directory.
 pub fn run_config(ckpt: &Path) -> Result<serde_json::Value> {
     let path = ckpt.join(runtime::layout::POLICY_CONFIG);
-    let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
-    serde_json::from_str(&text).map_err(|e| TrainError::Checkpoint {
+    let text = std::fs::read_to_string(&path).map_err(|e| InspectError::io(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| InspectError::Checkpoint {
         path: path.clone(),
         message: e.to_string(),
     })
@@ -93,7 +93,7 @@ pub fn read_frames(
     depth_camera: Option<&str>,
     indices: &[usize],
 ) -> Result<Vec<Frame>> {
-    let input = |e: data::DataError| TrainError::Input(format!("{}: {e}", ds.root.display()));
+    let input = |e: data::DataError| InspectError::Input(format!("{}: {e}", ds.root.display()));
     let mut cameras = schema.cameras.clone();
     cameras.extend(depth_camera.map(str::to_owned));
     let cot = match &schema.cot_column {
@@ -145,7 +145,7 @@ fn first_action_key(ds: &LeRobotDataset) -> Result<String> {
         .find(|(_, f)| f.dtype == "float32" || f.dtype == "float64")
         .map(|(k, _)| k.clone())
         .ok_or_else(|| {
-            TrainError::Input(format!(
+            InspectError::Input(format!(
                 "{}: the dataset has no action or other float feature",
                 ds.root.display()
             ))
@@ -157,7 +157,7 @@ fn first_action_key(ds: &LeRobotDataset) -> Result<String> {
 /// G = low byte (what `dualcot sim record` stores and `data inspect --dump-images` writes).
 pub fn load_depth(path: &Path) -> Result<Tensor> {
     let img = image::open(path)
-        .map_err(|e| TrainError::Input(format!("depth image {}: {e}", path.display())))?;
+        .map_err(|e| InspectError::Input(format!("depth image {}: {e}", path.display())))?;
     let (w, h) = (i64::from(img.width()), i64::from(img.height()));
     let metres = match img {
         image::DynamicImage::ImageLuma16(g) => {
@@ -167,7 +167,7 @@ pub fn load_depth(path: &Path) -> Result<Tensor> {
         image::DynamicImage::ImageRgb8(rgb) => unpack_depth(&rgb)?.f_squeeze_dim(0)?,
         image::DynamicImage::ImageRgba8(_) => unpack_depth(&img.to_rgb8())?.f_squeeze_dim(0)?,
         other => {
-            return Err(TrainError::Input(format!(
+            return Err(InspectError::Input(format!(
                 "depth image {}: {:?} pixels; expected 16-bit grey millimetres or RGB with \
                  millimetres packed in R (high byte) and G (low byte)",
                 path.display(),

@@ -7,7 +7,7 @@
 use crate::cot_match::{CotSummary, CotTally, FrameCot};
 use crate::frames::{run_config, Frame, FrameSchema};
 use crate::probe::{pool_depth, DepthProbe, ProbeScores, ProbeSet};
-use crate::{Result, TrainError};
+use crate::{InspectError, Result};
 use models::prompt::Tokenizer;
 use policy::linguistic_cot::AuxDecoder;
 use policy::Observation;
@@ -62,8 +62,8 @@ pub struct Explainer {
     cot: Option<CotDecoder>,
 }
 
-fn input(message: impl Into<String>) -> TrainError {
-    TrainError::Input(message.into())
+fn input(message: impl Into<String>) -> InspectError {
+    InspectError::Input(message.into())
 }
 
 impl Explainer {

@@ -7,15 +7,15 @@
 //! Saved as `depth_probe.safetensors` (layers, input standardisation, baselines) and
 //! `depth_probe.json` ([`ProbeConfig`] plus the training report).
 
-use crate::optim::{AdamW, AdamWConfig, GroupConfig};
-use crate::schedule::Schedule;
-use crate::{Result, TrainError};
+use crate::{InspectError, Result};
 use models::checkpoint::{save_safetensors, write_atomic, Weights};
 use models::nn::Linear;
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 use tch::nn::{Init, VarStore};
 use tch::{Device, Kind, Tensor};
+use train::optim::{AdamW, AdamWConfig, GroupConfig};
+use train::schedule::Schedule;
 
 pub const PROBE_WEIGHTS: &str = "depth_probe.safetensors";
 pub const PROBE_CONFIG: &str = "depth_probe.json";
@@ -291,7 +291,7 @@ impl DepthProbe {
 
     /// Writes `depth_probe.safetensors` and `depth_probe.json` (config + `report`) into `dir`.
     pub fn save(&self, dir: &Path, report: &serde_json::Value) -> Result<()> {
-        std::fs::create_dir_all(dir).map_err(|e| TrainError::io(dir, e))?;
+        std::fs::create_dir_all(dir).map_err(|e| InspectError::io(dir, e))?;
         let mut vars: Vec<(String, Tensor)> = self.vs.variables().into_iter().collect();
         vars.sort_by(|a, b| a.0.cmp(&b.0));
         let named: Vec<(&str, &Tensor)> = vars.iter().map(|(k, t)| (k.as_str(), t)).collect();
@@ -304,7 +304,7 @@ impl DepthProbe {
     /// Loads a probe saved by [`Self::save`].
     pub fn load(dir: &Path, device: Device) -> Result<Self> {
         let path = dir.join(PROBE_CONFIG);
-        let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
+        let text = std::fs::read_to_string(&path).map_err(|e| InspectError::io(&path, e))?;
         let json: serde_json::Value =
             serde_json::from_str(&text).map_err(|e| input(format!("{}: {e}", path.display())))?;
         let config: ProbeConfig = serde_json::from_value(json["probe"].clone())
@@ -526,8 +526,8 @@ pub fn train_probe(
     Ok((probe, log))
 }
 
-fn input(message: impl Into<String>) -> TrainError {
-    TrainError::Input(message.into())
+fn input(message: impl Into<String>) -> InspectError {
+    InspectError::Input(message.into())
 }
 
 #[cfg(test)]

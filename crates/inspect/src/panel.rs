@@ -4,7 +4,7 @@
 
 use crate::explain::Explanation;
 use crate::frames::Frame;
-use crate::{Result, TrainError};
+use crate::{InspectError, Result};
 use image::{imageops, Rgb, RgbImage};
 use models::checkpoint::write_atomic;
 use plot::{draw_text, fill};
@@ -43,7 +43,7 @@ pub struct Panel<'a> {
 fn values(tile: &DepthTile, max_depth: f32) -> Result<(i64, i64, Vec<f32>, Vec<bool>)> {
     let size = tile.depth.size();
     if size.len() != 2 {
-        return Err(TrainError::Input(format!(
+        return Err(InspectError::Input(format!(
             "depth tile `{}` must be [H, W], got {size:?}",
             tile.label
         )));
@@ -240,7 +240,7 @@ pub fn write_page(
     frame: &Frame,
     e: &Explanation,
 ) -> Result<(PathBuf, PathBuf)> {
-    std::fs::create_dir_all(dir).map_err(|err| TrainError::io(dir, err))?;
+    std::fs::create_dir_all(dir).map_err(|err| InspectError::io(dir, err))?;
     let short = |name: &str| name.rsplit('.').next().unwrap_or(name).replace('_', " ");
     let labels: Vec<String> = info.camera_names.iter().map(|c| short(c)).collect();
     let mut depths = Vec::new();
@@ -315,7 +315,7 @@ pub fn write_page(
         captions,
     })?;
     let png_path = dir.join(format!("{stem}.png"));
-    let bytes = plot::encode_png(&png).map_err(|err| TrainError::Input(err.to_string()))?;
+    let bytes = plot::encode_png(&png).map_err(|err| InspectError::Input(err.to_string()))?;
     write_atomic(&png_path, &bytes)?;
 
     let mut md = String::new();
