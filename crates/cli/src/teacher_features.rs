@@ -75,7 +75,7 @@ pub fn run(args: &Args) -> Result<()> {
         "depth" => {
             let (w, h) = (i64::from(img.width()), i64::from(img.height()));
             let teacher = DepthPatchTeacher::new(h, w, args.patch)?;
-            let depth = train::batch::unpack_depth(&img)?;
+            let depth = train::teacher::unpack_depth(&img)?;
             (
                 teacher.features(&depth)?,
                 [h / args.patch, w / args.patch],

@@ -19,10 +19,12 @@ use policy::visual_cot::{DepthPatchTeacher, Teacher};
 use policy::{DualCotPolicy, PolicyConfig};
 use std::path::PathBuf;
 use tch::{Device, Kind};
-use train::batch::{BatchBuilder, TeacherInput};
+use train::batch::BatchBuilder;
 use train::optim::{AdamW, AdamWConfig};
+use train::params::policy_parameters;
 use train::schedule::Schedule;
-use train::step::{policy_parameters, train_step, StepConfig, StepModels};
+use train::step::{train_step, StepConfig, StepModels};
+use train::teacher::TeacherInput;
 
 fn fixtures() -> PathBuf {
     PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../fixtures"))

@@ -9,7 +9,7 @@ use data::sample::{SampleReader, SampleSchema};
 use image::RgbImage;
 use std::path::Path;
 use tch::Tensor;
-use train::batch::unpack_depth;
+use train::teacher::unpack_depth;
 
 /// What a checkpoint's run config says about its inputs.
 #[derive(Debug, Clone, PartialEq)]

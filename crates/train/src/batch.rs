@@ -1,86 +1,17 @@
 //! From dataset samples to policy inputs: camera images through the VLM's image processor,
 //! instruction through its tokenizer, state and action chunk normalised, CoT text tokenised for
 //! the aux LM (with its end token), and teacher features from the simulator's depth camera (or
-//! from the teacher-feature cache).
+//! from the teacher-feature cache; see [`crate::teacher`]).
 
-use crate::teacher_cache::TeacherCache;
+use crate::teacher::TeacherInput;
 use crate::{Result, TrainError};
 use data::normalize::Normalizer;
 use data::sample::Sample;
 use data::transforms::ImageTransform;
 use models::processor::ImageProcessor;
 use models::prompt::Tokenizer;
-use policy::da3_teacher::Da3Teacher;
-use policy::visual_cot::{DepthPatchTeacher, Teacher};
 use policy::{ImageInput, Observation, Targets};
-use tch::{Device, Kind, Tensor};
-
-/// Where the visual-CoT targets come from.
-pub enum TeacherInput {
-    None,
-    /// The sample camera at this index is a depth map packed as 16-bit millimetres in R (high)
-    /// and G (low), tiled by the teacher.
-    PackedDepth {
-        camera: usize,
-        teacher: DepthPatchTeacher,
-    },
-    /// Depth Anything 3 features of the sample camera at this index.
-    Da3 {
-        camera: usize,
-        teacher: Box<Da3Teacher>,
-    },
-    /// Features computed earlier, read from a cache by the sample's `teacher_key`.
-    Cached(TeacherCache),
-}
-
-impl TeacherInput {
-    /// The sample camera the teacher reads, if it reads one.
-    pub fn camera(&self) -> Option<usize> {
-        match self {
-            TeacherInput::PackedDepth { camera, .. } | TeacherInput::Da3 { camera, .. } => {
-                Some(*camera)
-            }
-            TeacherInput::None | TeacherInput::Cached(_) => None,
-        }
-    }
-
-    /// Points the teacher at another sample camera (a reader with fewer cameras).
-    pub fn set_camera(&mut self, index: usize) {
-        if let TeacherInput::PackedDepth { camera, .. } | TeacherInput::Da3 { camera, .. } = self {
-            *camera = index;
-        }
-    }
-
-    /// (P, d_t) of the features.
-    pub fn dims(&self) -> Option<(i64, i64)> {
-        match self {
-            TeacherInput::None => None,
-            TeacherInput::PackedDepth { teacher, .. } => Some(teacher.dims()),
-            TeacherInput::Da3 { teacher, .. } => Some(teacher.dims()),
-            TeacherInput::Cached(cache) => Some(cache.dims()),
-        }
-    }
-
-    /// The teacher's `[P, d_t]` features of one sample (`None` without a teacher).
-    pub fn features_of(&self, s: &Sample) -> Result<Option<Tensor>> {
-        match self {
-            TeacherInput::None => Ok(None),
-            TeacherInput::PackedDepth { camera, teacher } => {
-                let img = s.images.get(*camera).ok_or_else(|| {
-                    TrainError::Input(format!("sample {} has no depth camera {camera}", s.index))
-                })?;
-                Ok(Some(teacher.features(&unpack_depth(img)?)?))
-            }
-            TeacherInput::Da3 { camera, teacher } => {
-                let img = s.images.get(*camera).ok_or_else(|| {
-                    TrainError::Input(format!("sample {} has no DA3 camera {camera}", s.index))
-                })?;
-                Ok(Some(teacher.features_rgb(img)?))
-            }
-            TeacherInput::Cached(cache) => Ok(Some(cache.features(&s.teacher_key)?)),
-        }
-    }
-}
+use tch::{Device, Tensor};
 
 pub struct BatchBuilder {
     pub processor: ImageProcessor,
@@ -195,15 +126,4 @@ impl BatchBuilder {
         };
         Ok((obs, targets))
     }
-}
-
-/// `[1, H, W]` metres from a depth image packed as 16-bit millimetres over R (high) and G (low).
-pub fn unpack_depth(img: &image::RgbImage) -> Result<Tensor> {
-    let mm: Vec<f32> = img
-        .pixels()
-        .map(|p| f32::from(u16::from(p[0]) << 8 | u16::from(p[1])) / 1000.0)
-        .collect();
-    Ok(Tensor::f_from_slice(&mm)?
-        .f_view([1, img.height() as i64, img.width() as i64])?
-        .f_to_kind(Kind::Float)?)
 }

@@ -6,8 +6,8 @@
 
 use crate::checkpoint::{write_checkpoint_files, TrainerState};
 use crate::optim::{AdamW, AdamWConfig};
+use crate::params::policy_parameters;
 use crate::starvla_head::StarVlaHead;
-use crate::step::policy_parameters;
 use crate::{Result, TrainError};
 use data::normalize::{FeatureStats, NormMode, NormalizationStats, Normalizer};
 use models::prompt::Tokenizer;

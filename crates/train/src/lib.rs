@@ -18,13 +18,16 @@ pub mod error;
 pub mod fused_cpu;
 pub mod init;
 pub mod metrics;
+pub mod micro_batch;
 pub mod optim;
+pub mod params;
 pub mod plots;
 pub mod replicas;
 pub mod run;
 pub mod schedule;
 pub mod starvla_head;
 pub mod step;
+pub mod teacher;
 pub mod teacher_cache;
 
 pub use error::{Result, TrainError};

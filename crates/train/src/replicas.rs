@@ -10,7 +10,8 @@
 //! run concurrently: [`crate::step::train_step`] draws each micro-batch's noise before handing
 //! it out, so which thread computes it does not change the numbers.
 
-use crate::step::{micro_batch_backward, policy_parameters, MicroBatchLosses};
+use crate::micro_batch::{micro_batch_backward, MicroBatchLosses};
+use crate::params::policy_parameters;
 use crate::{Result, TrainError};
 use policy::flow_matching::FlowDraws;
 use policy::linguistic_cot::AuxDecoder;

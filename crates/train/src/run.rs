@@ -4,17 +4,19 @@
 //! and `--resume` from the newest one.
 
 use crate::aux_pretrain::{pretrain_aux_lm, save_aux_lm, PretrainConfig};
-use crate::batch::{BatchBuilder, TeacherInput};
+use crate::batch::BatchBuilder;
 use crate::budget::StepBudget;
 use crate::checkpoint::{restore, Checkpointer, TrainerState};
 use crate::config::{TeacherSection, TrainConfig};
 use crate::ema::Ema;
 use crate::metrics::MetricsLog;
 use crate::optim::{AdamW, AdamWConfig, GroupConfig};
+use crate::params::policy_parameters;
 use crate::replicas::Replicas;
 use crate::schedule::Schedule;
-use crate::step::{policy_parameters, train_step, StepConfig, StepModels};
-use crate::teacher_cache::{attach, CacheSpec, CacheStatus};
+use crate::step::{train_step, StepConfig, StepModels};
+use crate::teacher::{attach, CacheSpec, TeacherInput};
+use crate::teacher_cache::CacheStatus;
 use crate::{Result, TrainError};
 use data::cot::{CotReader, CotSource};
 use data::dataset::LeRobotDataset;

@@ -3,6 +3,7 @@
 //! (seed, step), so the noise and flow-matching times of step k are the same whether or not the
 //! run was interrupted before it — which is what makes a resumed run equal an uninterrupted one.
 
+use crate::micro_batch::{micro_batch_backward, MicroBatchLosses};
 use crate::optim::AdamW;
 use crate::replicas::Replicas;
 use crate::schedule::Schedule;
@@ -154,52 +155,4 @@ fn run_round(
         out.push(t?);
     }
     Ok(out)
-}
-
-/// The loss values of one micro-batch whose backward pass has run (it is skipped when the
-/// total is NaN/Inf: that step will not be applied).
-#[derive(Debug, Clone, Copy)]
-pub struct MicroBatchLosses {
-    pub total: f64,
-    pub action: f64,
-    pub visual: Option<f64>,
-    pub linguistic: Option<f64>,
-}
-
-/// Forward and backward of one micro-batch, its loss divided by `divisor` (the number of
-/// micro-batches of the step) so that the accumulated gradients are their mean.
-pub fn micro_batch_backward(
-    policy: &DualCotPolicy,
-    obs: &[Observation],
-    targets: &Targets,
-    aux: Option<&AuxDecoder>,
-    draws: &FlowDraws,
-    divisor: f64,
-) -> Result<MicroBatchLosses> {
-    let l = policy.loss_drawn(obs, targets, aux, draws)?;
-    let total = l.total.double_value(&[]);
-    if total.is_finite() {
-        l.total.f_div_scalar(divisor)?.backward();
-    }
-    Ok(MicroBatchLosses {
-        total,
-        action: l.action,
-        visual: l.visual,
-        linguistic: l.linguistic,
-    })
-}
-
-/// The policy's trainable parameters with their optimizer groups.
-pub fn policy_parameters(policy: &DualCotPolicy) -> Vec<(String, tch::Tensor, usize)> {
-    let mut params: Vec<(String, tch::Tensor, usize)> = policy
-        .vs
-        .variables()
-        .into_iter()
-        .map(|(name, t)| {
-            let group = DualCotPolicy::group_of(&name);
-            (name, t, group)
-        })
-        .collect();
-    params.sort_by(|a, b| a.0.cmp(&b.0));
-    params
 }

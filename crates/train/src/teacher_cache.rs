@@ -12,12 +12,10 @@
 //! `<file>.tmp.<pid>` and renamed when complete, so a crash mid-write never leaves a file that
 //! looks finished.
 
-use crate::batch::TeacherInput;
 use crate::{Result, TrainError};
-use data::cot::CotSource;
 use data::dataset::LeRobotDataset;
 use data::loader::{for_each_batch, LoaderConfig};
-use data::sample::{Sample, SampleReader, SampleSchema};
+use data::sample::{Sample, SampleReader};
 use memmap2::Mmap;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
@@ -416,62 +414,4 @@ fn collect_files(root: &Path, dir: &Path, out: &mut Vec<(String, u64, u128)>) ->
 pub fn cache_path(dir: &Path, teacher: &serde_json::Value) -> PathBuf {
     let h = fnv1a(teacher.to_string().as_bytes(), FNV_START);
     dir.join(format!("teacher-{h:016x}.bin"))
-}
-
-/// Where and for what a run caches its teacher's features.
-pub struct CacheSpec {
-    pub dir: PathBuf,
-    /// The teacher's kind and configuration (the cache's [`CacheKey::teacher`]).
-    pub teacher: serde_json::Value,
-    /// The dataset's action key (every sample reader needs one).
-    pub action: String,
-    /// Decoding threads while building.
-    pub workers: usize,
-}
-
-/// Swaps a live teacher for its cache under `spec.dir`: opens (or builds) the cache of this
-/// dataset and teacher, and removes the teacher's camera from `cameras` when only the teacher
-/// read it (index ≥ `vlm_cameras`), so training no longer decodes it. A teacher input that reads
-/// no camera is returned unchanged.
-pub fn attach(
-    ds: &LeRobotDataset,
-    cameras: &mut Vec<String>,
-    vlm_cameras: usize,
-    mut teacher: TeacherInput,
-    spec: &CacheSpec,
-) -> Result<(TeacherInput, Option<CacheStatus>)> {
-    let (Some(camera), Some((patches, dim))) = (teacher.camera(), teacher.dims()) else {
-        return Ok((teacher, None));
-    };
-    let name = cameras
-        .get(camera)
-        .cloned()
-        .ok_or_else(|| TrainError::Input(format!("teacher camera index {camera} out of range")))?;
-    let key = CacheKey {
-        teacher: spec.teacher.clone(),
-        patches,
-        dim,
-        dataset: dataset_fingerprint(ds)?,
-    };
-    // the cache is built from a reader of the teacher's camera alone
-    let schema = SampleSchema {
-        cameras: vec![name],
-        state: None,
-        action: spec.action.clone(),
-        horizon: 1,
-        cot: CotSource::None,
-    };
-    let reader = SampleReader::new(ds, schema).map_err(|e| TrainError::Input(e.to_string()))?;
-    teacher.set_camera(0);
-    let path = cache_path(&spec.dir, &key.teacher);
-    let live = |s: &Sample| -> Result<Tensor> {
-        teacher
-            .features_of(s)?
-            .ok_or_else(|| TrainError::Input("the teacher gave no features to cache".into()))
-    };
-    let (cache, status) = TeacherCache::open_or_build(&path, &key, &reader, spec.workers, &live)?;
-    if camera >= vlm_cameras {
-        cameras.remove(camera);
-    }
-    Ok((TeacherInput::Cached(cache), Some(status)))
 }

@@ -16,9 +16,10 @@ use tch::{Device, Kind, Tensor};
 use train::checkpoint::{restore, Checkpointer, TrainerState};
 use train::ema::Ema;
 use train::optim::{AdamW, AdamWConfig, GroupConfig};
+use train::params::policy_parameters;
 use train::replicas::Replicas;
 use train::schedule::Schedule;
-use train::step::{policy_parameters, train_step, StepConfig, StepModels};
+use train::step::{train_step, StepConfig, StepModels};
 
 static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
