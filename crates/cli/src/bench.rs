@@ -1,7 +1,7 @@
 //! `dualcot bench ...`: forward-pass timings, with the PyTorch reference timed in the same run
 //! when a Python with torch + transformers is given.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use models::bench::{synthetic_prompt, time_runs};
 use models::pipeline::{parse_device, parse_dtype};
 use models::presets;
@@ -157,30 +157,7 @@ fn reference_timing(python: &PathBuf, args: &VlmArgs) -> Result<serde_json::Valu
             "--threads",
             &args.timing.threads.to_string(),
         ]);
-    reference_json(python, &mut cmd)
-}
-
-/// Runs a Python reference benchmark and reads the JSON object on its last output line.
-pub(crate) fn reference_json(
-    python: &std::path::Path,
-    cmd: &mut Command,
-) -> Result<serde_json::Value> {
-    let out = cmd
-        .output()
-        .with_context(|| format!("running {}", python.display()))?;
-    if !out.status.success() {
-        bail!(
-            "reference benchmark failed: {}",
-            String::from_utf8_lossy(&out.stderr)
-                .lines()
-                .last()
-                .unwrap_or("")
-        );
-    }
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let last = stdout.lines().last().unwrap_or("");
-    serde_json::from_str(last)
-        .with_context(|| format!("reading the reference's JSON line `{last}`"))
+    crate::bench_reference::reference_json(python, &mut cmd)
 }
 
 /// Decoded frames per second of one video file, and samples per second of the loader with one

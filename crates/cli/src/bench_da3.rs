@@ -136,5 +136,5 @@ fn reference(python: &Path, cfg: &Da3Config, args: &Args) -> Result<serde_json::
         .args(["--runs", &args.runs.to_string()])
         .args(["--warmup", &args.warmup.to_string()])
         .args(["--threads", &args.threads.to_string()]);
-    crate::bench::reference_json(python, &mut cmd)
+    crate::bench_reference::reference_json(python, &mut cmd)
 }

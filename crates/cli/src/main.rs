@@ -4,6 +4,7 @@
 mod bench;
 mod bench_da3;
 mod bench_latency;
+mod bench_reference;
 mod bench_serve;
 mod bench_train;
 mod data_cmd;

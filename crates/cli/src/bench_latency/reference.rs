@@ -3,9 +3,9 @@
 //! and times the three variants on the same token sequences. The spec travels as a JSON file;
 //! the parameter counts coming back prove the shapes match.
 
+use super::args::Args;
 use super::setup::{parameters, Setup};
 use super::timing::Variant;
-use super::Args;
 use anyhow::{bail, Context, Result};
 use models::bench::Timings;
 use policy::sequence::layout;
@@ -76,7 +76,7 @@ pub fn run(
         .with_context(|| format!("writing {}", file.display()))?;
     let mut cmd = Command::new(python);
     cmd.arg(script()).arg("--spec").arg(&file);
-    let result = crate::bench::reference_json(python, &mut cmd);
+    let result = crate::bench_reference::reference_json(python, &mut cmd);
     let _ = std::fs::remove_file(&file);
     let result = result?;
     for (part, prefix) in [("vlm", "vlm."), ("head", "action_head.")] {

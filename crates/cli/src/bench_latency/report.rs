@@ -2,9 +2,9 @@
 //! total, medians in ms), the ratios parallel / non-CoT and AR-CoT / parallel, the PyTorch-eager
 //! columns when the reference ran, and one JSON object.
 
+use super::args::Args;
 use super::setup::{parameters, Setup};
 use super::timing::{Measured, Variant};
-use super::Args;
 use anyhow::Result;
 use serde_json::{json, Value};
 

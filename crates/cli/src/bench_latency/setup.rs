@@ -3,8 +3,8 @@
 //! policy is the parallel one without its query tokens), so the rows differ only in the
 //! architecture.
 
+use super::args::Args;
 use super::timing::Variant;
-use super::Args;
 use anyhow::{anyhow, bail, Context, Result};
 use models::bench::synthetic_prompt;
 use models::presets;
