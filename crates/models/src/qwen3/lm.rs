@@ -2,7 +2,9 @@
 //! (tied to the token embedding unless the checkpoint has `lm_head.weight`). In DualCoT it is the
 //! frozen auxiliary decoder: it reads prefix vectors + embedded CoT tokens.
 
-use super::{KvCache, LmHead, TextConfig, TextModel};
+use super::cache::KvCache;
+use super::config::TextConfig;
+use super::text::{LmHead, TextModel};
 use crate::checkpoint::{read_json, Weights};
 use crate::{ModelError, Result};
 use std::path::Path;
