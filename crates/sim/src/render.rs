@@ -34,8 +34,16 @@ impl RgbImage {
             .unwrap_or_else(|| image::RgbImage::new(self.width, self.height))
     }
     pub fn save_png(&self, path: &Path) -> Result<(), SimError> {
-        crate::report::save_rgb(&self.to_image(), path)
+        save_rgb(&self.to_image(), path)
     }
+}
+
+/// Writes an image as a file (PNG by its extension).
+pub(crate) fn save_rgb(img: &image::RgbImage, path: &Path) -> Result<(), SimError> {
+    img.save(path).map_err(|source| SimError::Image {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 impl DepthImage {

@@ -3,17 +3,11 @@
 //! system fonts).
 
 use crate::eval::EvalReport;
+use crate::render::save_rgb;
 use crate::SimError;
 use image::{Rgb, RgbImage};
 use plot::{draw_text, fill, Bar, BarChart};
 use std::path::{Path, PathBuf};
-
-pub(crate) fn save_rgb(img: &RgbImage, path: &Path) -> Result<(), SimError> {
-    img.save(path).map_err(|source| SimError::Image {
-        path: path.to_path_buf(),
-        source,
-    })
-}
 
 const BAR_COLORS: [[u8; 3]; 4] = [[66, 133, 244], [52, 168, 83], [251, 188, 5], [234, 67, 53]];
 
