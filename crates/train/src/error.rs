@@ -34,4 +34,9 @@ impl TrainError {
             source,
         }
     }
+
+    /// An [`TrainError::Input`]: the configuration, the data or an argument is unusable.
+    pub fn input(message: impl Into<String>) -> Self {
+        TrainError::Input(message.into())
+    }
 }

@@ -29,5 +29,6 @@ pub mod starvla_head;
 pub mod step;
 pub mod teacher;
 pub mod teacher_cache;
+pub mod trainer;
 
 pub use error::{Result, TrainError};

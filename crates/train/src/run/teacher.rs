@@ -1,0 +1,96 @@
+//! The run's teacher: where the visual-CoT targets come from (`model.teacher`: the simulator's
+//! packed depth camera, Depth Anything 3 on a camera, or none), swapped for its feature cache
+//! when `data.teacher_cache` is on, and the cameras samples must be read with for it.
+
+use crate::config::{TeacherSection, TrainConfig};
+use crate::teacher::{attach, CacheSpec, TeacherInput};
+use crate::teacher_cache::CacheStatus;
+use crate::{Result, TrainError};
+use data::dataset::LeRobotDataset;
+use policy::visual_cot::DepthPatchTeacher;
+use tch::Device;
+
+pub struct RunTeacher {
+    /// The teacher, or its cache in place of it.
+    pub input: TeacherInput,
+    /// (P, d_t) of its features; (1, 1) without a teacher.
+    pub dims: (i64, i64),
+    /// The cameras samples are read with: the VLM's (`data.cameras`), then the one only the
+    /// live teacher reads.
+    pub cameras: Vec<String>,
+    /// The teacher-feature cache, when one is used.
+    pub cache: Option<CacheStatus>,
+}
+
+impl RunTeacher {
+    /// The configured teacher on `ds` (a DA3 model is loaded onto `device`); with
+    /// `data.teacher_cache`, its cache under `data.teacher_cache_dir` (or
+    /// `<out>/teacher_cache`), opened or built now.
+    pub fn prepare(cfg: &TrainConfig, ds: &LeRobotDataset, device: Device) -> Result<Self> {
+        let input = |e: data::DataError| TrainError::input(e.to_string());
+        let mut cameras = cfg.data.cameras.clone();
+        let teacher = match &cfg.model.teacher {
+            Some(TeacherSection::Depth { camera, patch }) => {
+                let f = ds.info.feature(&ds.root, camera).map_err(input)?;
+                let t = DepthPatchTeacher::new(f.shape[0], f.shape[1], *patch)?;
+                cameras.push(camera.clone());
+                TeacherInput::PackedDepth {
+                    camera: cameras.len() - 1,
+                    teacher: t,
+                }
+            }
+            Some(section @ TeacherSection::Da3 { camera, .. }) => {
+                let index = match cameras.iter().position(|c| c == camera) {
+                    Some(i) => i,
+                    None => {
+                        cameras.push(camera.clone());
+                        cameras.len() - 1
+                    }
+                };
+                let f = ds.info.feature(&ds.root, camera).map_err(input)?;
+                TeacherInput::Da3 {
+                    camera: index,
+                    teacher: Box::new(crate::da3::teacher(section, &f.shape, device)?),
+                }
+            }
+            None => TeacherInput::None,
+        };
+        let dims = teacher.dims().unwrap_or((1, 1));
+        let (teacher, cache) = if cfg.data.teacher_cache {
+            let spec = CacheSpec {
+                dir: cfg
+                    .data
+                    .teacher_cache_dir
+                    .clone()
+                    .unwrap_or_else(|| cfg.output.dir.join("teacher_cache")),
+                teacher: serde_json::to_value(&cfg.model.teacher).unwrap_or_default(),
+                action: cfg.data.action.clone(),
+                workers: cfg.data.workers,
+            };
+            attach(ds, &mut cameras, cfg.data.cameras.len(), teacher, &spec)?
+        } else {
+            (teacher, None)
+        };
+        if let Some(c) = &cache {
+            match &c.built {
+                Some(why) => println!(
+                    "teacher cache: built {} ({} frames, {:.1} s; {why})",
+                    c.path.display(),
+                    c.frames,
+                    c.seconds
+                ),
+                None => println!(
+                    "teacher cache: reusing {} ({} frames)",
+                    c.path.display(),
+                    c.frames
+                ),
+            }
+        }
+        Ok(Self {
+            input: teacher,
+            dims,
+            cameras,
+            cache,
+        })
+    }
+}
