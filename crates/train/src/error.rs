@@ -16,6 +16,8 @@ pub enum TrainError {
         message: String,
     },
     #[error(transparent)]
+    Runtime(#[from] runtime::RuntimeError),
+    #[error(transparent)]
     Model(#[from] models::ModelError),
     #[error(transparent)]
     Policy(#[from] policy::PolicyError),
@@ -31,5 +33,10 @@ impl TrainError {
             path: path.into(),
             source,
         }
+    }
+
+    /// An [`TrainError::Input`]: the configuration, the data or an argument is unusable.
+    pub fn input(message: impl Into<String>) -> Self {
+        TrainError::Input(message.into())
     }
 }

@@ -9,15 +9,17 @@ use policy::action_head::DitConfig;
 use policy::linguistic_cot::AuxDecoder;
 use policy::sequence::PromptTokens;
 use policy::{DualCotPolicy, ImageInput, Observation, PolicyConfig, Targets};
+use runtime::layout::{POLICY_WEIGHTS, TRAIN_WEIGHTS};
 use std::path::PathBuf;
 use tch::nn::OptimizerConfig;
 use tch::{Device, Kind, Tensor};
-use train::checkpoint::{restore, Checkpointer, TrainerState, POLICY_WEIGHTS, TRAIN_WEIGHTS};
+use train::checkpoint::{restore, Checkpointer, TrainerState};
 use train::ema::Ema;
 use train::optim::{AdamW, AdamWConfig, GroupConfig};
+use train::params::policy_parameters;
 use train::replicas::Replicas;
 use train::schedule::Schedule;
-use train::step::{policy_parameters, train_step, StepConfig, StepModels};
+use train::step::{train_step, StepConfig, StepModels};
 
 static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
 

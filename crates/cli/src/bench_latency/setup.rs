@@ -3,16 +3,17 @@
 //! policy is the parallel one without its query tokens), so the rows differ only in the
 //! architecture.
 
+use super::args::Args;
 use super::timing::Variant;
-use super::Args;
 use anyhow::{anyhow, bail, Context, Result};
 use models::bench::synthetic_prompt;
 use models::presets;
 use policy::action_head::DitConfig;
 use policy::sequence::PromptTokens;
 use policy::{CotMode, DualCotPolicy, ImageInput, Observation, PolicyConfig};
+use runtime::layout::VLM_CONFIG;
+use runtime::loaded::{ActInput, LoadedPolicy};
 use tch::{Device, Kind, Tensor};
-use train::inference::{ActInput, LoadedPolicy, VLM_CONFIG};
 
 /// Tokens of the instruction in the random-weights observation.
 const INSTRUCTION_TOKENS: i64 = 20;
@@ -60,7 +61,7 @@ impl Setup {
                     )
                 }
                 Some(dir) => {
-                    let dir = train::checkpoint::resolve(dir)?;
+                    let dir = runtime::checkpoint::resolve(dir)?;
                     let loaded = LoadedPolicy::load(&dir, device)
                         .with_context(|| format!("loading the checkpoint {}", dir.display()))?;
                     let obs = checkpoint_observation(&loaded, args.images)?;
