@@ -8,7 +8,7 @@ mod lm;
 mod text;
 
 pub use cache::KvCache;
-pub use config::{RopeScaling, TextConfig};
+pub use config::TextConfig;
 pub use lm::Qwen3Lm;
 pub(crate) use text::LmHead;
 pub use text::{Deepstack, TextModel, TextRotary};
