@@ -146,8 +146,7 @@ fn reference_timing(python: &PathBuf, args: &VlmArgs) -> Result<serde_json::Valu
     if args.device != "cpu" || args.dtype != "f32" {
         bail!("the transformers reference runs on cpu in f32 only");
     }
-    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../../python/goldens/bench_transformers.py");
+    let script = crate::assets::repo_file("python/goldens/bench_transformers.py")?;
     let mut cmd = Command::new(python);
     cmd.arg(&script)
         .args(["--config", &args.preset, "--json"])

@@ -39,13 +39,9 @@ pub struct Args {
     reference: Option<PathBuf>,
 }
 
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
 fn config(preset: &str) -> Result<Da3Config> {
     Ok(if preset == "tiny" {
-        Da3Config::from_checkpoint_dir(&repo().join("fixtures/da3_tiny"))?
+        crate::assets::da3_tiny_config()?
     } else {
         Da3Config::preset(preset)?
     })
@@ -128,7 +124,7 @@ pub fn run(args: &Args) -> Result<()> {
 /// Runs `python/goldens/bench_da3.py` on the same config and shapes; its last line is JSON.
 fn reference(python: &Path, cfg: &Da3Config, args: &Args) -> Result<serde_json::Value> {
     let mut cmd = Command::new(python);
-    cmd.arg(repo().join("python/goldens/bench_da3.py"))
+    cmd.arg(crate::assets::repo_file("python/goldens/bench_da3.py")?)
         .args(["--config", &serde_json::to_string(cfg)?])
         .args(["--height", &args.height.to_string()])
         .args(["--width", &args.width.to_string()])

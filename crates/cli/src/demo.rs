@@ -188,9 +188,10 @@ fn dataset_matches(demos: &Path, record: &crate::sim_record::RecordArgs) -> bool
 
 pub fn run(args: &DemoArgs) -> Result<()> {
     let start = Instant::now();
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
+    // the run config and VLM files travel inside the binary: the demo runs from any directory
+    let assets = crate::assets::write_demo_assets(&args.out)?;
     let variants: Vec<CotMode> = if args.ablation {
         ABLATION.to_vec()
     } else {
@@ -310,7 +311,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             format!("optim.steps={steps}"),
             format!("optim.seed={}", args.seed),
             format!("model.cot={name}"),
-            format!("model.vlm={}", root.join("fixtures/qwen3vl_tiny").display()),
+            format!("model.vlm={}", assets.vlm.display()),
         ];
         if let Some(m) = minutes {
             o.push(format!("optim.minutes={m:.3}"));
@@ -322,7 +323,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         o.extend(args.overrides.iter().cloned());
         Ok(o)
     };
-    let config_path = root.join("configs/sim_demo.toml");
+    let config_path = assets.config.clone();
     // `both` trains first: with a budget it takes what fits and every other variant then trains
     // as many steps as it did; without one every variant trains exactly --steps.
     let mut order = variants.clone();

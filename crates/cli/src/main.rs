@@ -1,6 +1,7 @@
 //! `dualcot`: the command-line entry point. Parsing and wiring only; the work is done by the
 //! library crates.
 
+mod assets;
 mod bench;
 mod bench_da3;
 mod bench_latency;
@@ -32,6 +33,10 @@ use clap::{Parser, Subcommand};
     about = "DualCoT-VLA in Rust: train, serve and inspect a vision-language-action policy"
 )]
 struct Cli {
+    /// A dualcot checkout, for the Python reference scripts of `bench … --reference` (default:
+    /// the checkout this binary was built from).
+    #[arg(long, value_name = "DIR")]
+    repo: Option<std::path::PathBuf>,
     #[command(subcommand)]
     command: Command,
 }
@@ -113,6 +118,9 @@ fn keep_freed_memory() {
 }
 
 fn run(cli: Cli) -> Result<()> {
+    if let Some(dir) = cli.repo {
+        assets::set_repo(dir);
+    }
     match cli.command {
         Command::Demo(args) => demo::run(&args),
         Command::VlmForward(args) => vlm_forward::run(&args),

@@ -7,13 +7,20 @@ mod common;
 
 use common::{dualcot, tmp};
 use std::path::Path;
+use std::process::Command;
 
 /// Runs `dualcot demo --json` at smoke sizes with `extra` arguments; returns its stdout after
 /// checking the tables it prints.
 fn smoke_demo(out: &Path, extra: &[&str]) -> String {
-    let output = dualcot()
-        .args(["demo", "--json", "--out"])
-        .arg(out)
+    let mut cmd = dualcot();
+    cmd.arg("demo").arg("--out").arg(out);
+    smoke_demo_with(cmd, extra)
+}
+
+/// [`smoke_demo`] with `cmd` (`dualcot demo` and where it runs) given.
+fn smoke_demo_with(mut cmd: Command, extra: &[&str]) -> String {
+    let output = cmd
+        .arg("--json")
         .args(extra)
         .args([
             "--episodes-per-task",
@@ -66,8 +73,9 @@ fn smoke_demo(out: &Path, extra: &[&str]) -> String {
 }
 
 /// The last line's JSON, each listed variant's and the baselines' rates checked, and the cot =
-/// both checkpoint's weights present.
-fn check_json(stdout: &str, modes: &[&str]) {
+/// both checkpoint's weights present (a relative checkpoint path is from `cwd`, where the demo
+/// ran).
+fn check_json(stdout: &str, modes: &[&str], cwd: &Path) {
     let last = stdout.lines().last().expect("demo printed nothing");
     let json: serde_json::Value = serde_json::from_str(last).expect("last line is JSON");
     let suites = ["spatial", "object", "goal", "long"];
@@ -89,7 +97,7 @@ fn check_json(stdout: &str, modes: &[&str]) {
     check(&json["expert"], "expert");
     check(&json["random"], "random");
     assert!(json["wall_seconds"].as_f64().unwrap() > 0.0);
-    let ckpt = std::path::PathBuf::from(json["checkpoint"].as_str().expect("checkpoint"));
+    let ckpt = cwd.join(json["checkpoint"].as_str().expect("checkpoint"));
     assert!(
         ckpt.join(train::checkpoint::POLICY_WEIGHTS).is_file(),
         "no policy weights in the checkpoint {}",
@@ -102,7 +110,7 @@ fn demo_ablation_smoke_prints_the_documented_json() {
     let out = tmp("demo-smoke");
     let stdout = smoke_demo(&out, &["--ablation"]);
     let modes = ["none", "visual", "linguistic", "both"];
-    check_json(&stdout, &modes);
+    check_json(&stdout, &modes, &out);
     // under the budget cot = both trains first and the others take its step count
     let stage = |mode: &str| {
         stdout
@@ -133,6 +141,74 @@ fn demo_in_child_processes_reads_their_reports() {
         stdout.contains("child processes"),
         "no child processes in:\n{stdout}"
     );
-    check_json(&stdout, &["both"]);
+    check_json(&stdout, &["both"], &out);
     assert!(out.join("report-both/report.json").is_file());
+}
+
+/// A command that runs `exe` where the checkout's `configs/`, `fixtures/` and `python/` are
+/// empty (a private mount namespace, `unshare -rm`, with an empty directory bound over each).
+/// `Err` when this machine cannot make one.
+fn with_checkout_hidden(exe: &Path, empty: &Path) -> Result<Command, String> {
+    let repo = common::repo()
+        .canonicalize()
+        .map_err(|e| format!("the checkout: {e}"))?;
+    std::fs::create_dir_all(empty).map_err(|e| format!("{}: {e}", empty.display()))?;
+    let script =
+        "set -e; for d in configs fixtures python; do mount --bind \"$1\" \"$2/$d\"; done; \
+                  shift 2; exec \"$@\"";
+    let unshare = || {
+        let mut cmd = Command::new("unshare");
+        cmd.args(["-rm", "--propagation", "private", "sh", "-c", script, "sh"])
+            .arg(empty)
+            .arg(&repo);
+        cmd
+    };
+    // the same namespace once with a command that says whether the directories look empty
+    let probe = unshare()
+        .args(["sh", "-c", "ls \"$0/fixtures\" | wc -l"])
+        .arg(&repo)
+        .output()
+        .map_err(|e| format!("unshare (util-linux): {e}"))?;
+    let listed = String::from_utf8_lossy(&probe.stdout);
+    if !probe.status.success() || listed.trim() != "0" {
+        return Err(format!(
+            "a private mount namespace (`unshare -rm` and `mount --bind`) to hide the checkout: \
+             {} {listed}{}",
+            probe.status,
+            String::from_utf8_lossy(&probe.stderr)
+        ));
+    }
+    let mut cmd = unshare();
+    cmd.arg(exe);
+    Ok(cmd)
+}
+
+#[test]
+fn an_installed_binary_runs_the_demo_from_an_empty_directory() {
+    // the binary alone, away from the build, started in an empty directory without cargo's
+    // environment or a library path, and the checkout's configs and fixtures out of sight:
+    // what `cargo install` gives a user
+    let root = tmp("demo-installed");
+    let bin = root.join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    let exe = bin.join("dualcot");
+    std::fs::copy(env!("CARGO_BIN_EXE_dualcot"), &exe).unwrap();
+    let work = root.join("empty");
+    std::fs::create_dir_all(&work).unwrap();
+    let Some(mut cmd) = testkit::require(with_checkout_hidden(&exe, &root.join("mount"))) else {
+        return;
+    };
+    cmd.current_dir(&work)
+        .env_remove("CARGO_MANIFEST_DIR")
+        .env_remove("LD_LIBRARY_PATH")
+        .arg("demo");
+    let stdout = smoke_demo_with(cmd, &[]);
+    check_json(&stdout, &["both"], &work);
+    // everything it wrote is under its default --out, relative to where it ran
+    let written: Vec<_> = std::fs::read_dir(&work)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .collect();
+    assert_eq!(written, ["runs"], "{written:?}");
+    assert!(work.join("runs/demo/report-both/report.md").is_file());
 }

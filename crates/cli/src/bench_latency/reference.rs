@@ -12,8 +12,8 @@ use policy::sequence::layout;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-fn script() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../python/bench_latency.py")
+fn script() -> Result<PathBuf> {
+    crate::assets::repo_file("python/bench_latency.py")
 }
 
 /// The shapes and sequences of this run, as the reference reads them.
@@ -75,7 +75,7 @@ pub fn run(
     std::fs::write(&file, serde_json::to_string(&spec)?)
         .with_context(|| format!("writing {}", file.display()))?;
     let mut cmd = Command::new(python);
-    cmd.arg(script()).arg("--spec").arg(&file);
+    cmd.arg(script()?).arg("--spec").arg(&file);
     let result = crate::bench::reference_json(python, &mut cmd);
     let _ = std::fs::remove_file(&file);
     let result = result?;
