@@ -8,7 +8,8 @@ use std::thread::JoinHandle;
 use tokio::sync::oneshot;
 
 use crate::backend::PolicyBackend;
-use crate::server::{ServeError, Server, ServerConfig};
+use crate::config::{ServeError, ServerConfig};
+use crate::server::Server;
 
 pub struct BackgroundServer {
     addr: SocketAddr,

@@ -12,14 +12,21 @@
 
 pub mod backend;
 pub mod background;
+mod batcher;
 pub mod client;
+pub mod config;
+mod http;
 pub mod msgpack;
+mod openpi;
 pub mod schema;
 pub mod server;
+mod session;
+mod starvla;
 
 pub use backend::{ActionChunk, EchoBackend, PolicyBackend, SlowBackend};
 pub use background::BackgroundServer;
 pub use client::{Client, ClientError, ReplyActions};
+pub use config::{Protocol, ServeError, ServerConfig};
 pub use msgpack::{DType, NdArray, Value};
 pub use schema::{Image, Observation, ObservationSchema};
-pub use server::{run, serve, Protocol, ServeError, Server, ServerConfig};
+pub use server::{run, serve, Server};
