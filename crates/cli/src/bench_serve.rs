@@ -8,6 +8,7 @@
 
 use crate::serve_cmd::{server_config, CheckpointBackend};
 use anyhow::{bail, Context, Result};
+use numeric::quantile::quantile_sorted;
 use runtime::loaded::LoadedPolicy;
 use serve::{
     ActionChunk, BackgroundServer, Client, Image, Observation, ObservationSchema, PolicyBackend,
@@ -70,16 +71,6 @@ impl PolicyBackend for Counting {
         }
         self.inner.infer(batch)
     }
-}
-
-/// numpy's default (linear) percentile of sorted samples.
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let pos = q * (sorted.len() - 1) as f64;
-    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    sorted[lo] + (sorted[hi] - sorted[lo]) * (pos - lo as f64)
 }
 
 /// A fixed observation in the checkpoint's layout: a gradient frame per camera, a state when
@@ -238,12 +229,12 @@ fn row(batching: bool, clients: usize, repeats: &[Repeat]) -> Row {
         clients,
         requests: lat.len(),
         repeats: repeats.len(),
-        p50_ms: percentile(&lat, 0.5),
-        p99_ms: percentile(&lat, 0.99),
+        p50_ms: quantile_sorted(&lat, 0.5),
+        p99_ms: quantile_sorted(&lat, 0.99),
         mean_ms: lat.iter().sum::<f64>() / lat.len().max(1) as f64,
-        throughput_rps: percentile(&tp, 0.5),
+        throughput_rps: quantile_sorted(&tp, 0.5),
         throughput_range: [tp[0], tp[tp.len() - 1]],
-        policy_infer_p50_ms: percentile(&pol, 0.5),
+        policy_infer_p50_ms: quantile_sorted(&pol, 0.5),
         mean_batch: batches.iter().sum::<usize>() as f64 / batches.len().max(1) as f64,
     }
 }
@@ -318,10 +309,10 @@ fn overhead_pairs(
             }
             Ok(Overhead {
                 pairs,
-                in_process_ms: percentile(&local, 0.5),
-                round_trip_ms: percentile(&remote, 0.5),
-                overhead_ms: percentile(&diff, 0.5),
-                outside_policy_ms: percentile(&outside, 0.5),
+                in_process_ms: quantile_sorted(&local, 0.5),
+                round_trip_ms: quantile_sorted(&remote, 0.5),
+                overhead_ms: quantile_sorted(&diff, 0.5),
+                outside_policy_ms: quantile_sorted(&outside, 0.5),
                 threads: tch::get_num_threads(),
             })
         })

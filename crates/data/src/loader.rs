@@ -4,6 +4,7 @@
 use crate::dataset::LeRobotDataset;
 use crate::sample::{Sample, SampleReader};
 use crate::{DataError, Result};
+use numeric::splitmix::SplitMix64;
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::mpsc;
@@ -39,21 +40,14 @@ impl Default for LoaderConfig {
     }
 }
 
-/// The frame order of `epoch`: a Fisher–Yates shuffle driven by SplitMix64 seeded with
+/// The frame order of `epoch`: a Fisher–Yates shuffle driven by [`SplitMix64`] seeded with
 /// `seed` and the epoch, so every run and every worker count sees the same order.
 pub fn epoch_order(len: usize, seed: u64, epoch: u64, shuffle: bool) -> Vec<usize> {
     let mut order: Vec<usize> = (0..len).collect();
     if shuffle {
-        let mut state = seed ^ epoch.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        let mut next = || {
-            state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = state;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        };
+        let mut rng = SplitMix64::new(seed ^ epoch.wrapping_mul(SplitMix64::GAMMA));
         for i in (1..len).rev() {
-            let j = (next() % (i as u64 + 1)) as usize;
+            let j = (rng.next_u64() % (i as u64 + 1)) as usize;
             order.swap(i, j);
         }
     }

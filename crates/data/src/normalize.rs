@@ -10,6 +10,7 @@
 //! - [`NormalizationStats`]: the JSON file written next to a checkpoint, from which the server
 //!   rebuilds the normaliser to unnormalise actions.
 
+use numeric::quantile;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -47,14 +48,11 @@ struct Running {
     m2: f64,
 }
 
-/// `np.quantile(values, q)` with numpy's default `method="linear"`: virtual index `(n - 1) q`,
-/// interpolated between its floor and the next order statistic the way numpy's `_lerp` does.
-/// Reorders `values` (selection, not a full sort). `values` must not be empty.
+/// `np.quantile(values, q)` with numpy's default `method="linear"` ([`numeric::quantile`]):
+/// the two order statistics around the rank found by selection rather than a full sort
+/// (reorders `values`). `values` must not be empty.
 fn quantile_linear(values: &mut [f32], q: f64) -> f64 {
-    let n = values.len();
-    let h = (n - 1) as f64 * q;
-    let lo = (h.floor() as usize).min(n - 1);
-    let gamma = h - lo as f64;
+    let (lo, gamma) = quantile::rank(values.len(), q);
     let (_, a, right) = values.select_nth_unstable_by(lo, f32::total_cmp);
     let a = *a as f64;
     let b = right
@@ -62,12 +60,7 @@ fn quantile_linear(values: &mut [f32], q: f64) -> f64 {
         .copied()
         .min_by(f32::total_cmp)
         .map_or(a, |v| v as f64);
-    let diff = b - a;
-    if gamma >= 0.5 {
-        b - diff * (1.0 - gamma)
-    } else {
-        a + diff * gamma
-    }
+    quantile::lerp(a, b, gamma)
 }
 
 /// Appends the numbers of a (possibly nested) JSON list to `out`; a bare number counts as a list

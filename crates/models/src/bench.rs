@@ -48,7 +48,8 @@ pub fn synthetic_prompt(
     })
 }
 
-/// Median and spread of repeated timings, in milliseconds.
+/// Median and spread of repeated timings, in milliseconds: the 0.5, 0.1 and 0.9 quantiles of
+/// [`numeric::quantile`] (linear interpolation between the closest ranks, as numpy's default).
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct Timings {
     pub median_ms: f64,
@@ -60,15 +61,7 @@ pub struct Timings {
 impl Timings {
     pub fn from_samples(mut ms: Vec<f64>) -> Self {
         ms.sort_by(f64::total_cmp);
-        let at = |q: f64| {
-            if ms.is_empty() {
-                return f64::NAN;
-            }
-            // linear interpolation between closest ranks, as numpy's default percentile
-            let pos = q * (ms.len() - 1) as f64;
-            let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-            ms[lo] + (ms[hi] - ms[lo]) * (pos - lo as f64)
-        };
+        let at = |q: f64| numeric::quantile::quantile_sorted(&ms, q);
         Self {
             median_ms: at(0.5),
             p10_ms: at(0.1),

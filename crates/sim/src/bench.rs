@@ -13,6 +13,7 @@ pub struct BenchResult {
     pub steps_per_run: usize,
     /// Steps per second of each run (step + render both cameras), sorted.
     pub runs: Vec<f64>,
+    /// The median run ([`numeric::quantile`]: the mean of the middle two for an even count).
     pub median_steps_per_s: f64,
 }
 
@@ -43,7 +44,7 @@ pub fn rendered_steps_per_second(
     }
     std::hint::black_box(sink);
     rates.sort_by(|a, b| a.total_cmp(b));
-    let median = rates[rates.len() / 2];
+    let median = numeric::quantile::quantile_sorted(&rates, 0.5);
     Ok(BenchResult {
         width: renderer.width,
         height: renderer.height,

@@ -100,18 +100,13 @@ impl GraspSummary {
     }
 }
 
-/// The median of `v` (None when empty).
-pub(crate) fn median(mut v: Vec<f32>) -> Option<f32> {
+/// The median of `v` ([`numeric::quantile::median`]; None when empty).
+pub(crate) fn median(v: Vec<f32>) -> Option<f32> {
     if v.is_empty() {
         return None;
     }
-    v.sort_by(f32::total_cmp);
-    let n = v.len();
-    Some(if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    })
+    let v: Vec<f64> = v.into_iter().map(f64::from).collect();
+    Some(numeric::quantile::median(&v) as f32)
 }
 
 #[cfg(test)]

@@ -1,16 +1,18 @@
-//! A tiny deterministic RNG (SplitMix64). Owned here so results never change with a
-//! dependency's version.
+//! The simulator's deterministic RNG: [`numeric::splitmix::SplitMix64`] with the draws the
+//! simulator makes (uniform, range, approximately normal, index below n). Defined in this
+//! workspace, so results never change with a dependency's version.
 
-/// SplitMix64: fast, well mixed, and stable across platforms and releases.
+use numeric::splitmix::SplitMix64;
+
 #[derive(Clone, Debug)]
 pub struct Rng {
-    state: u64,
+    inner: SplitMix64,
 }
 
 impl Rng {
     pub fn new(seed: u64) -> Self {
         Self {
-            state: seed ^ 0x9E37_79B9_7F4A_7C15,
+            inner: SplitMix64::new(seed ^ SplitMix64::GAMMA),
         }
     }
 
@@ -18,18 +20,14 @@ impl Rng {
     pub fn from_parts(parts: &[u64]) -> Self {
         let mut r = Rng::new(0x0005_EED0_FD0A_1C07);
         for &p in parts {
-            r.state ^= p.wrapping_mul(0xD134_2543_DE82_EF95);
+            r.inner.state ^= p.wrapping_mul(0xD134_2543_DE82_EF95);
             r.next_u64();
         }
         r
     }
 
     pub fn next_u64(&mut self) -> u64 {
-        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.inner.next_u64()
     }
 
     /// Uniform in [0, 1).
