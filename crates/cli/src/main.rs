@@ -1,3 +1,5 @@
+//! Job: the `dualcot` command line.
+//!
 //! `dualcot`: the command-line entry point. Parsing and wiring only; the work is done by the
 //! library crates.
 

@@ -1,4 +1,4 @@
-//! LeRobot datasets in and out (the `data` crate of dualcot).
+//! Job: LeRobot datasets in and out — read, write, video, CoT text, normalisation, batches.
 //!
 //! - [`writer`]: writing a v3.0 dataset (episodes, videos or PNGs, metadata, stats).
 //! - [`cot`]: CoT text from a text column, a token-id column or a JSONL sidecar.

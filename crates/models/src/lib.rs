@@ -1,3 +1,5 @@
+//! Job: transformer families (Qwen3-VL, Qwen3 LM, Depth Anything 3) and their HF checkpoints.
+//!
 //! Transformer families and their Hugging Face checkpoints, on libtorch through `tch`.
 //!
 //! - [`da3`]: the Depth Anything 3 encoder (the visual CoT's teacher) and its preprocessing.

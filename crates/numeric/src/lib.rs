@@ -1,7 +1,7 @@
-//! Small exact numerics shared by crates that share nothing else: sample quantiles
-//! ([`quantile`]) and the SplitMix64 generator ([`splitmix`]).
+//! Job: the exact numerics crates share — sample quantiles and the SplitMix64 generator.
 //!
-//! No dependencies, no tensors, no I/O: each function is defined once here so that a dataset's
+//! [`quantile`]: numpy's linear-interpolation quantiles; [`splitmix`]: the generator. No
+//! dependencies, no tensors, no I/O: each function is defined once here so that a dataset's
 //! statistics, a benchmark's percentiles and a simulator's medians use the same rule, and every
 //! seeded shuffle or simulated draw the same generator.
 

@@ -1,3 +1,5 @@
+//! Job: raster charts (line, bar) as PNG, without system fonts.
+//!
 //! Small raster charts for reports and training runs, drawn pixel by pixel so they need no
 //! system fonts: a 3x5 bitmap font ([`font`]), filled rectangles and lines ([`canvas`]), line
 //! charts with linear or log y ([`line`]) and bar charts ([`bar`]).

@@ -1,3 +1,5 @@
+//! Job: the DualCoT-VLA model — its forward pass, joint loss and action sampling.
+//!
 //! The DualCoT-VLA policy (paper §3): one Qwen3-VL forward over `[V_obs, Q_vis, L_instr, Q_lin]`
 //! gives H_vis, H_lin and H_vlm; the visual CoT distils a frozen teacher's dense features from
 //! H_vis, the linguistic CoT decodes CoT text from P_lin(H_lin) through a frozen Qwen3 LM, and a

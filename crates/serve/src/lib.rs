@@ -1,3 +1,5 @@
+//! Job: serving a policy over websockets (openpi and starVLA requests), knowing no model.
+//!
 //! An openpi-compatible websocket policy server.
 //!
 //! Wire format (openpi `openpi-client==0.1.2`): on connect the server sends one binary msgpack
@@ -6,6 +8,10 @@
 //! numpy arrays use openpi's `msgpack_numpy` encoding ([`msgpack`]). Errors are sent as a text
 //! frame followed by close code 1011. `GET /healthz` answers `200 OK`. starVLA's
 //! `{type, request_id, payload}` envelope is understood on the same port.
+//!
+//! By job: [`config`] (settings and their checks), [`server`] (bind, accept, shutdown), `http`
+//! (upgrade, health, API key), `session` (one websocket connection), `batcher` (the inference
+//! thread batching across connections), `openpi` and `starvla` (the two request formats).
 //!
 //! Plug a real policy in by implementing [`PolicyBackend`] and calling [`run`] or [`serve`].
 //! [`Client`] is the matching blocking client.

@@ -1,3 +1,5 @@
+//! Job: the embedded tabletop benchmark — scenes, renderer, scripted expert, evaluator.
+//!
 //! `sim`: the embedded tabletop benchmark. A small, fast, deterministic stand-in for LIBERO
 //! with the same structure (suites spatial / object / goal / long, seeded initial states,
 //! 7-D delta actions, 8-D proprio), an RGB + depth renderer for an agent-view and a wrist

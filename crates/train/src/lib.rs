@@ -1,11 +1,15 @@
-//! Training DualCoT-VLA: AdamW with parameter groups and checkpointable state ([`optim`]; on
-//! CPU its elementwise work runs as fused loops over the raw f32 values, [`fused_cpu`]),
-//! warmup + cosine schedule ([`schedule`]), an EMA of the weights ([`ema`]), atomic checkpoints
-//! with exact resume ([`checkpoint`], in the layout of [`runtime::layout`]), dataset samples to
-//! policy inputs ([`batch`]), random checkpoints for tests and serving ([`init`]; with a starVLA
-//! action head, [`starvla_head`]), JSONL metrics ([`metrics`]) and their PNG plots ([`plots`]),
-//! the teacher-feature cache ([`teacher_cache`]), the step itself ([`step`]) and its
-//! data-parallel replicas on CPU threads ([`replicas`]).
+//! Job: training the policy — the run, its step, optimizer, schedule, checkpoints, metrics.
+//!
+//! Training DualCoT-VLA: AdamW with parameter groups and checkpointable state ([`optim`]; on CPU
+//! its elementwise work runs as fused loops over the raw f32 values, [`fused_cpu`]), warmup +
+//! cosine schedule ([`schedule`]), an EMA of the weights ([`ema`]), atomic checkpoints with exact
+//! resume ([`checkpoint`], in the layout of [`runtime::layout`]), dataset samples to policy inputs
+//! ([`batch`]), random checkpoints for tests and serving ([`init`]; with a starVLA action head,
+//! [`starvla_head`]), JSONL metrics ([`metrics`]) and their PNG plots ([`plots`]), the teacher or
+//! its feature cache ([`teacher`], [`teacher_cache`]), the step itself ([`step`], each thread's
+//! micro-batch in [`micro_batch`], the trainable parameters in [`params`]) and its data-parallel
+//! replicas on CPU threads ([`replicas`]). [`trainer::Trainer`] owns what a step changes and is the
+//! one place a step happens; [`run`] is a whole `dualcot train` run, stage by stage.
 
 pub mod aux_pretrain;
 pub mod batch;
