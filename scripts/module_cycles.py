@@ -11,6 +11,8 @@ other), 0 otherwise. crates/cli/tests/module_graph.rs checks the same rule in `c
 
     python3 scripts/module_cycles.py            # every crate
     python3 scripts/module_cycles.py --edges    # also print each crate's file graph
+    python3 scripts/module_cycles.py --crates   # only print the crate graph (mermaid), from
+                                                # the [dependencies] of crates/*/Cargo.toml
 """
 
 import os
@@ -257,7 +259,27 @@ def cycles(edges):
     return out
 
 
+def crate_graph():
+    """crate -> the workspace crates its [dependencies] name."""
+    crates = os.path.join(ROOT, "crates")
+    names = sorted(
+        n for n in os.listdir(crates) if os.path.isfile(os.path.join(crates, n, "Cargo.toml"))
+    )
+    graph = {}
+    for name in names:
+        with open(os.path.join(crates, name, "Cargo.toml"), encoding="utf-8") as f:
+            text = f.read()
+        deps = text.split("[dependencies]", 1)[1].split("\n[", 1)[0] if "[dependencies]" in text else ""
+        graph[name] = [d for d in names if re.search(rf"^{re.escape(d)}(\.workspace|\s*=)", deps, re.M)]
+    return graph
+
+
 def main():
+    if "--crates" in sys.argv[1:]:
+        print("graph TD")
+        for name, deps in crate_graph().items():
+            print(f"  {name} --> {' & '.join(deps)}" if deps else f"  {name}")
+        return 0
     show = "--edges" in sys.argv[1:]
     crates = os.path.join(ROOT, "crates")
     found = False
