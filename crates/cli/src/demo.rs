@@ -37,13 +37,13 @@ pub struct DemoArgs {
     pub eval_episodes: usize,
     /// Actions executed from each predicted chunk (8) before the policy is queried again.
     /// Every 2 actions the policy corrects its own misses twice as often as at 4
-    /// (docs/demo-experiments.md), at twice the queries.
+    /// (docs/experiments/evaluation.md), at twice the queries.
     #[arg(long, default_value_t = 2)]
     pub replan: usize,
     /// Temporal ensembling of the overlapping chunks at evaluation (`sim eval --ensemble`):
     /// each executed action is the mean of every chunk's prediction for that step, weighted
     /// exp(-DECAY * age in steps). Off when omitted: at 1 it moved eight checkpoints by
-    /// +1.7 ± 1.2 points, within the evaluation's noise (README, "The demo").
+    /// +1.7 ± 1.2 points, within the evaluation's noise (docs/training.md, "The demo: what it measures today").
     #[arg(long, value_name = "DECAY")]
     pub ensemble: Option<f32>,
     /// Overrides every suite's episode step budget (short smoke runs).
@@ -64,7 +64,7 @@ pub struct DemoArgs {
     /// instruction, word for word, in four of the six), the same state instructed with that
     /// clause alone and the expert staying. At 16 `long` gained in two of three seeds and not
     /// in the third, and the average fell by 4.2 points on the mean, so the default is none
-    /// (docs/demo-experiments.md, the 2026-12-18 run (5ac6917)).
+    /// (docs/experiments/recording.md, 2026-12-18 (5ac6917)).
     #[arg(long, default_value_t = 0)]
     pub prefix_stays: usize,
     /// Seed of training (initialisation, batches, noise) and of the evaluation episodes.
@@ -93,7 +93,7 @@ pub struct DemoArgs {
 const EVAL_BATCH: usize = 64;
 
 /// Minutes the budget keeps for what follows training: evaluating the policy, the expert and a
-/// random policy took 1.6 min on the slowest machine timed (docs/demo-experiments.md).
+/// random policy took 1.6 min on the slowest machine timed (docs/experiments/timing.md).
 const EVAL_RESERVE_MINUTES: f64 = 2.0;
 
 /// Table 4's rows: the CoT variants, in the paper's order.
