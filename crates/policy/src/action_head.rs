@@ -24,6 +24,8 @@
 //! them at every step. Parameter names are starVLA's checkpoint keys without its `action_model.`
 //! prefix (`model.transformer_blocks.0.attn1.to_q`, `action_encoder.layer1`, `future_tokens`, ...).
 
+mod checkpointed;
+
 use crate::{PolicyError, Result};
 use models::nn::{attend, weight_init, Activation, LayerNorm, Linear};
 use tch::nn::{Init, Path};
@@ -263,6 +265,16 @@ impl DropoutMasks {
         Ok(kept / total.max(1.0))
     }
 
+    /// A set with no masks, carrying only the rate (what one block's recompute needs).
+    fn rate_only(p: f64) -> Self {
+        Self {
+            p,
+            rows: 0,
+            len: 0,
+            blocks: Vec::new(),
+        }
+    }
+
     fn apply(&self, x: &Tensor, keep: &Tensor) -> Result<Tensor> {
         Ok(x.f_mul(keep)?.f_mul_scalar(1.0 / (1.0 - self.p))?)
     }
@@ -431,6 +443,17 @@ impl Attention {
     }
 }
 
+/// The keys/values one block attends to.
+#[derive(Clone, Copy)]
+enum BlockKeys<'a> {
+    /// Its own input (a self-attending block).
+    Own,
+    /// Precomputed `(K, V)` and the padding mask.
+    Kv(&'a Tensor, &'a Tensor, Option<&'a Tensor>),
+    /// Projected from H_vlm in the block, with the padding mask.
+    Raw(&'a Tensor, Option<&'a Tensor>),
+}
+
 /// Where a cross-attending block takes its keys/values from.
 enum Keys<'a> {
     /// Precomputed once per chunk.
@@ -481,26 +504,34 @@ impl Block {
         Modulation::new(&emb[0], &emb[1])
     }
 
+    /// What this block attends to, out of a forward's `keys`.
+    fn keys<'a>(&self, keys: &'a Keys) -> BlockKeys<'a> {
+        match (self.cross, keys) {
+            (None, _) => BlockKeys::Own,
+            (Some(i), Keys::Cached(ctx)) => {
+                BlockKeys::Kv(&ctx.kv[i].0, &ctx.kv[i].1, ctx.mask.as_ref())
+            }
+            (Some(_), Keys::Raw { h_vlm, mask }) => BlockKeys::Raw(h_vlm, *mask),
+        }
+    }
+
     fn forward(
         &self,
         x: &Tensor,
         ada: &Modulation,
-        keys: &Keys,
+        keys: BlockKeys,
         drop: Option<(&DropoutMasks, &BlockMasks)>,
     ) -> Result<Tensor> {
         let h = ada.apply(&plain_norm(x, self.width, ADA_NORM_EPS)?)?;
-        let attn = match (self.cross, keys) {
-            (None, _) => {
+        let attn = match keys {
+            BlockKeys::Own => {
                 let (k, v) = self.attn1.keys_values(&h)?;
                 self.attn1.forward(&h, &k, &v, None)?
             }
-            (Some(i), Keys::Cached(ctx)) => {
-                let (k, v) = &ctx.kv[i];
-                self.attn1.forward(&h, k, v, ctx.mask.as_ref())?
-            }
-            (Some(_), Keys::Raw { h_vlm, mask }) => {
+            BlockKeys::Kv(k, v, mask) => self.attn1.forward(&h, k, v, mask)?,
+            BlockKeys::Raw(h_vlm, mask) => {
                 let (k, v) = self.attn1.keys_values(h_vlm)?;
-                self.attn1.forward(&h, &k, &v, *mask)?
+                self.attn1.forward(&h, &k, &v, mask)?
             }
         };
         let attn = match drop {
@@ -582,7 +613,9 @@ pub struct ActionHead {
     state_dim: Option<i64>,
     time_linear_1: Linear,
     time_linear_2: Linear,
-    blocks: Vec<Block>,
+    blocks: Vec<recompute::Shared<Block>>,
+    /// Recompute each block during backward instead of keeping its activations.
+    checkpoint_blocks: bool,
     proj_out_1: Linear,
     proj_out_2: Linear,
     enc_layer1: Linear,
@@ -635,7 +668,9 @@ impl ActionHead {
                 n_cross - 1
             });
             let bp = &model / "transformer_blocks" / i.to_string();
-            blocks.push(Block::new(bp, cfg, vlm_dim, cross)?);
+            blocks.push(recompute::Shared(
+                Block::new(bp, cfg, vlm_dim, cross)?.into(),
+            ));
         }
         let enc = &p / "action_encoder";
         let state_encoder = match state_dim {
@@ -665,6 +700,7 @@ impl ActionHead {
             time_linear_1: linear(&time / "linear_1", TIME_PROJ_DIM, w)?,
             time_linear_2: linear(&time / "linear_2", w, w)?,
             blocks,
+            checkpoint_blocks: false,
             proj_out_1: linear(&model / "proj_out_1", w, 2 * w)?,
             proj_out_2,
             enc_layer1: linear(&enc / "layer1", action_dim, w)?,
@@ -676,6 +712,12 @@ impl ActionHead {
             future_tokens,
             position_embedding,
         })
+    }
+
+    /// With `on`, a training forward keeps only each DiT block's inputs and recomputes the
+    /// block during backward (activation checkpointing); the numbers are the same.
+    pub fn set_activation_checkpointing(&mut self, on: bool) {
+        self.checkpoint_blocks = on;
     }
 
     pub fn action_dim(&self) -> i64 {
@@ -1053,7 +1095,12 @@ impl ActionHead {
             None => actions,
         };
         for (i, (block, ada)) in self.blocks.iter().zip(&time.blocks).enumerate() {
-            x = block.forward(&x, ada, keys, dropout.map(|d| (d, &d.blocks[i])))?;
+            let drop = dropout.map(|d| (d, &d.blocks[i]));
+            x = if self.checkpoint_blocks {
+                checkpointed::block(block, &x, ada, block.keys(keys), drop)?
+            } else {
+                block.forward(&x, ada, block.keys(keys), drop)?
+            };
         }
         let x = time.out.apply(&plain_norm(&x, w, OUT_NORM_EPS)?)?;
         let len = x.size()[1];

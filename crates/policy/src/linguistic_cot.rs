@@ -47,6 +47,12 @@ impl AuxDecoder {
     pub fn width(&self) -> i64 {
         self.lm.config().hidden_size
     }
+
+    /// Activation checkpointing of the LM's decoder layers: the gradient that flows through
+    /// the frozen LM into P_lin recomputes each layer instead of keeping its activations.
+    pub fn set_activation_checkpointing(&mut self, on: bool) {
+        self.lm.model.set_activation_checkpointing(on);
+    }
 }
 
 /// P_lin: d_vlm → d_aux.

@@ -197,6 +197,14 @@ impl DualCotPolicy {
         }
     }
 
+    /// Activation checkpointing (`model.activation_checkpointing = "layers"`): every vision
+    /// block, text decoder layer and DiT block keeps only its inputs during a training forward
+    /// and is recomputed during backward. Same numbers, less memory, one more forward.
+    pub fn set_activation_checkpointing(&mut self, on: bool) {
+        self.vlm.set_activation_checkpointing(on);
+        self.head.set_activation_checkpointing(on);
+    }
+
     pub fn device(&self) -> Device {
         self.device
     }

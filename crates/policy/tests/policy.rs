@@ -704,3 +704,73 @@ fn p_lin_starts_out_writing_the_aux_lm_start_token() {
     let err = narrow.start_at(&aux, start).unwrap_err().to_string();
     assert!(err.contains("width"), "{err}");
 }
+
+/// Every parameter's gradient, by name (zeros where none reached it).
+fn gradients(policy: &DualCotPolicy) -> Vec<(String, Tensor)> {
+    let mut out: Vec<(String, Tensor)> = policy
+        .vs
+        .variables()
+        .into_iter()
+        .map(|(n, t)| {
+            let g = t.grad();
+            let g = if g.defined() {
+                g.copy()
+            } else {
+                t.zeros_like()
+            };
+            (n, g)
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
+#[test]
+fn activation_checkpointing_gives_the_same_gradients() {
+    let _rng = rng_lock();
+    tch::manual_seed(0);
+    let b = two_samples();
+    let mut policy = build(CotMode::Both, 1);
+    let mut aux = aux();
+    let draws = policy.flow_draws(&b.targets).unwrap();
+    assert!(draws.dropout.is_some(), "the tiny DiT draws dropout masks");
+    let run = |policy: &mut DualCotPolicy, aux: &mut AuxDecoder, on: bool| {
+        policy.set_activation_checkpointing(on);
+        aux.set_activation_checkpointing(on);
+        for (_, t) in policy.vs.variables() {
+            let mut g = t.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        }
+        let l = policy
+            .loss_drawn(&b.obs, &b.targets, Some(aux), &draws)
+            .unwrap();
+        l.total.backward();
+        (l.total.double_value(&[]), gradients(policy))
+    };
+    let (plain_loss, plain) = run(&mut policy, &mut aux, false);
+    let before = recompute::segments_recorded();
+    let (ck_loss, ck) = run(&mut policy, &mut aux, true);
+    // every vision block, text layer, DiT block and aux-LM layer was one recomputed segment
+    let vlm = &policy.vlm.config;
+    let expected = vlm.vision_config.depth
+        + vlm.text_config.num_hidden_layers
+        + policy.action_head().config().layers
+        + aux.lm.config().num_hidden_layers;
+    assert_eq!(recompute::segments_recorded() - before, expected as u64);
+    assert_eq!(plain_loss, ck_loss);
+    let mut reached = 0;
+    for ((name, a), (_, p)) in ck.iter().zip(&plain) {
+        let scale = p.abs().max().double_value(&[]);
+        if scale > 0.0 {
+            reached += 1;
+        }
+        let d = (a - p).abs().max().double_value(&[]) / scale.max(1e-30);
+        assert!(
+            d <= 1e-6,
+            "{name}: max relative |Δ| {d:.3e} with checkpointing"
+        );
+    }
+    assert!(reached > 50, "only {reached} parameters got a gradient");
+}

@@ -5,6 +5,7 @@ use super::cache::KvCache;
 use super::config::TextConfig;
 use crate::nn::{self, Activation, Embedding, GatedMlp, Linear, RmsNorm};
 use crate::{ModelError, Result};
+use recompute::Shared;
 use tch::nn::Path;
 use tch::{Kind, Tensor};
 
@@ -210,6 +211,7 @@ impl DecoderLayer {
 }
 
 /// What every layer of one forward shares: rotary tables and the attention mask.
+#[derive(Debug)]
 struct LayerContext {
     cos: Tensor,
     sin: Tensor,
@@ -251,10 +253,12 @@ impl LmHead {
 #[derive(Debug)]
 pub struct TextModel {
     pub embed_tokens: Embedding,
-    layers: Vec<DecoderLayer>,
+    layers: Vec<Shared<DecoderLayer>>,
     norm: RmsNorm,
     rotary: TextRotary,
     pub config: TextConfig,
+    /// Recompute each layer during backward instead of keeping its activations.
+    checkpoint_layers: bool,
 }
 
 impl TextModel {
@@ -263,7 +267,11 @@ impl TextModel {
             ModelError::input(format!("unsupported hidden_act `{}`", cfg.hidden_act))
         })?;
         let layers = (0..cfg.num_hidden_layers)
-            .map(|i| DecoderLayer::new(&p / "layers" / i, cfg, act))
+            .map(|i| {
+                Ok(Shared(
+                    DecoderLayer::new(&p / "layers" / i, cfg, act)?.into(),
+                ))
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             embed_tokens: Embedding::new(&p / "embed_tokens", cfg.vocab_size, cfg.hidden_size)?,
@@ -271,11 +279,18 @@ impl TextModel {
             norm: RmsNorm::new(&p / "norm", cfg.hidden_size, cfg.rms_norm_eps)?,
             rotary: TextRotary::new(cfg, p.device())?,
             config: cfg.clone(),
+            checkpoint_layers: false,
         })
     }
 
     pub fn num_layers(&self) -> usize {
         self.layers.len()
+    }
+
+    /// With `on`, a training forward keeps only each decoder layer's input and recomputes the
+    /// layer during backward (activation checkpointing); the numbers are the same.
+    pub fn set_activation_checkpointing(&mut self, on: bool) {
+        self.checkpoint_layers = on;
     }
 
     /// Runs the stack on input embeddings `[B, L, d]` and returns the final-norm hidden states
@@ -312,13 +327,38 @@ impl TextModel {
         let ctx = LayerContext { cos, sin, mask };
         let mut h = embeds.shallow_clone();
         for (i, layer) in self.layers.iter().enumerate() {
-            h = layer.forward(&h, &ctx, cache.as_deref_mut().map(|c| (c, i)))?;
+            h = match cache.as_deref_mut() {
+                Some(c) => layer.forward(&h, &ctx, Some((c, i)))?,
+                None if self.checkpoint_layers => checkpointed_layer(layer, &h, &ctx)?,
+                None => layer.forward(&h, &ctx, None)?,
+            };
             if let Some(ds) = deepstack.filter(|ds| i < ds.embeds.len()) {
                 h = add_at_mask(&h, ds.visual_mask, &ds.embeds[i])?;
             }
         }
         self.norm.forward(&h)
     }
+}
+
+/// `layer(h)` as one recomputed segment: its inputs are the hidden states and the shared
+/// rotary tables and mask.
+fn checkpointed_layer(
+    layer: &Shared<DecoderLayer>,
+    h: &Tensor,
+    ctx: &LayerContext,
+) -> Result<Tensor> {
+    let layer = layer.clone();
+    let mut out = recompute::checkpoint(&[h, &ctx.cos, &ctx.sin, &ctx.mask], 1, move |xs| {
+        let ctx = LayerContext {
+            cos: xs[1].shallow_clone(),
+            sin: xs[2].shallow_clone(),
+            mask: xs[3].shallow_clone(),
+        };
+        Ok(vec![layer
+            .forward(&xs[0], &ctx, None)
+            .map_err(|e| e.to_string())?])
+    })?;
+    Ok(out.remove(0))
 }
 
 /// `h` with `rows` added at the positions where `mask` ([B, L] bool) is true, in order. Built

@@ -77,6 +77,13 @@ impl Qwen3Vl {
         Ok((vs, model))
     }
 
+    /// Activation checkpointing of every vision block and text decoder layer (see
+    /// [`VisionModel::set_activation_checkpointing`]).
+    pub fn set_activation_checkpointing(&mut self, on: bool) {
+        self.visual.set_activation_checkpointing(on);
+        self.language_model.set_activation_checkpointing(on);
+    }
+
     pub fn vision_tokens(&self) -> VisionTokens {
         VisionTokens {
             image: self.config.image_token_id,

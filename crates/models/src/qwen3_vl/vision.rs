@@ -8,6 +8,7 @@
 use super::config::VisionConfig;
 use crate::nn::{self, Activation, Embedding, LayerNorm, Linear, Mlp};
 use crate::{ModelError, Result};
+use recompute::Shared;
 use tch::nn::{Init, Path};
 use tch::{Kind, Tensor};
 
@@ -189,13 +190,15 @@ impl PatchMerger {
 pub struct VisionModel {
     patch_embed: PatchEmbed,
     pos_embed: Embedding,
-    blocks: Vec<VisionBlock>,
+    blocks: Vec<Shared<VisionBlock>>,
     merger: PatchMerger,
     deepstack_merger_list: Vec<PatchMerger>,
     /// `[head_dim / 4]`: inverse frequencies of the 2-D rotary (each axis gets half the
     /// rotary width).
     rotary_inv_freq: Tensor,
     pub config: VisionConfig,
+    /// Recompute each block during backward instead of keeping its activations.
+    checkpoint_blocks: bool,
 }
 
 impl VisionModel {
@@ -224,7 +227,11 @@ impl VisionModel {
                 cfg.hidden_size,
             )?,
             blocks: (0..cfg.depth)
-                .map(|i| VisionBlock::new(&p / "blocks" / i, cfg, act))
+                .map(|i| {
+                    Ok(Shared(
+                        VisionBlock::new(&p / "blocks" / i, cfg, act)?.into(),
+                    ))
+                })
                 .collect::<Result<_>>()?,
             merger: PatchMerger::new(&p / "merger", cfg, false)?,
             deepstack_merger_list: (0..cfg.deepstack_visual_indexes.len())
@@ -232,7 +239,14 @@ impl VisionModel {
                 .collect::<Result<_>>()?,
             rotary_inv_freq,
             config: cfg.clone(),
+            checkpoint_blocks: false,
         })
+    }
+
+    /// With `on`, a training forward keeps only each block's input and recomputes the block
+    /// during backward (activation checkpointing); the numbers are the same.
+    pub fn set_activation_checkpointing(&mut self, on: bool) {
+        self.checkpoint_blocks = on;
     }
 
     /// Number of merged (LLM) tokens of an image grid.
@@ -254,7 +268,16 @@ impl VisionModel {
         let mut x = x;
         let mut deepstack = Vec::new();
         for (i, block) in self.blocks.iter().enumerate() {
-            x = block.forward(&x, &cos, &sin, &frames)?;
+            x = if self.checkpoint_blocks {
+                let (block, frames) = (block.clone(), frames.clone());
+                recompute::checkpoint(&[&x, &cos, &sin], 1, move |xs| {
+                    let y = block.forward(&xs[0], &xs[1], &xs[2], &frames);
+                    Ok(vec![y.map_err(|e| e.to_string())?])
+                })?
+                .remove(0)
+            } else {
+                block.forward(&x, &cos, &sin, &frames)?
+            };
             if let Some(level) = self
                 .config
                 .deepstack_visual_indexes
