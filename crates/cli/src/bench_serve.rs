@@ -47,6 +47,11 @@ pub struct ServeBenchArgs {
     /// CPU threads for libtorch.
     #[arg(long, default_value_t = 2)]
     threads: i32,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Weights and compute dtype of the served policy: f32 or bf16.
+    #[arg(long, default_value = "f32")]
+    dtype: String,
     /// Print one JSON object as the last line.
     #[arg(long)]
     json: bool,
@@ -341,7 +346,11 @@ pub fn run(args: &ServeBenchArgs) -> Result<()> {
     }
     tch::set_num_threads(args.threads);
     let dir = runtime::checkpoint::resolve(&args.checkpoint)?;
-    let loaded = LoadedPolicy::load(&dir, tch::Device::Cpu)?;
+    let loaded = LoadedPolicy::load_as(
+        &dir,
+        models::pipeline::parse_device(&args.device)?,
+        models::pipeline::parse_dtype(&args.dtype)?,
+    )?;
     let base = server_config(&loaded.inputs, &[])?;
     let obs = observation(args.image_size, &base.schema);
     let request = base.schema.to_openpi(&obs).map_err(anyhow::Error::msg)?;

@@ -70,6 +70,9 @@ pub struct DemoArgs {
     /// Seed of training (initialisation, batches, noise) and of the evaluation episodes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Where training and evaluation run: cpu, cuda, cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
     /// Also train cot = none, visual and linguistic with the same seed and as many steps as
     /// `cot = both` (equal steps, not equal minutes: `none` steps ~30 % faster), and print the
     /// paper's Table 4 layout.
@@ -188,6 +191,7 @@ fn dataset_matches(demos: &Path, record: &crate::sim_record::RecordArgs) -> bool
 
 pub fn run(args: &DemoArgs) -> Result<()> {
     let start = Instant::now();
+    let device = models::pipeline::parse_device(&args.device)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     // the run config and VLM files travel inside the binary: the demo runs from any directory
@@ -350,7 +354,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                 &config_path,
                 &fresh_training(mode, minutes, steps)?,
             )?;
-            let summary = train::run::run(&cfg, false, tch::Device::Cpu, !args.json)?;
+            let summary = train::run::run(&cfg, false, device, !args.json)?;
             if mode == CotMode::Both {
                 steps = summary.steps;
             }
@@ -364,7 +368,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                 "evaluating cot = {name} closed-loop, {} episodes per task",
                 args.eval_episodes
             ));
-            let mut trained = CheckpointPolicy::load(&cfg.output.dir)?;
+            let kind = cfg.optim.precision.compute_kind();
+            let mut trained = CheckpointPolicy::load(&cfg.output.dir, device, kind)?;
             // seeded after loading, as `sim eval --policy` does, so the numbers reproduce
             tch::manual_seed(eval.seed as i64);
             let report = sim::evaluate(&mut trained, &eval)?;

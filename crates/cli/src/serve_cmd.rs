@@ -26,6 +26,10 @@ pub struct ServeArgs {
     max_batch: usize,
     #[arg(long, default_value = "cpu")]
     device: String,
+    /// Weights and compute dtype: f32 or bf16 (mixed-precision inference; the checkpoint's
+    /// weights are f32 whatever trained them).
+    #[arg(long, default_value = "f32")]
+    dtype: String,
     /// Seed libtorch's generator (the flow-matching noise) once the policy is loaded: a client
     /// that is the server's only one then gets the same chunks as `sim eval --policy DIR
     /// --seed S` computes in-process. Without it the noise differs from run to run.
@@ -124,7 +128,8 @@ impl PolicyBackend for CheckpointBackend {
 pub fn run(args: &ServeArgs) -> Result<()> {
     let device = models::pipeline::parse_device(&args.device)?;
     let dir = runtime::checkpoint::resolve(&args.checkpoint)?;
-    let loaded = LoadedPolicy::load(&dir, device)?;
+    let kind = models::pipeline::parse_dtype(&args.dtype)?;
+    let loaded = LoadedPolicy::load_as(&dir, device, kind)?;
     let (horizon, action_dim) = (
         loaded.policy.config.horizon as usize,
         loaded.policy.config.action_dim as usize,

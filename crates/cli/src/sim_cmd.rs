@@ -82,6 +82,12 @@ pub enum SimCommand {
         /// Print one JSON summary object as the last line of output.
         #[arg(long)]
         json: bool,
+        /// Where a checkpoint policy runs: cpu, cuda, cuda:N.
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// A checkpoint policy's weights and compute dtype: f32 or bf16.
+        #[arg(long, default_value = "f32")]
+        dtype: String,
     },
     /// Record expert demonstrations as a LeRobot v3.0 dataset.
     Record(crate::sim_record::RecordArgs),
@@ -135,6 +141,8 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             trace_frames,
             out,
             json,
+            device,
+            dtype,
         } => {
             let mut p: Box<dyn sim::Policy> = match (server, policy) {
                 (Some(url), _) => {
@@ -151,7 +159,11 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     )?)
                 }
                 (None, Some(dir)) if std::path::Path::new(&dir).is_dir() => {
-                    let p = crate::sim_policy::CheckpointPolicy::load(std::path::Path::new(&dir))?;
+                    let p = crate::sim_policy::CheckpointPolicy::load(
+                        std::path::Path::new(&dir),
+                        models::pipeline::parse_device(&device)?,
+                        models::pipeline::parse_dtype(&dtype)?,
+                    )?;
                     // after loading, as `serve --seed` does: the same noise in both
                     tch::manual_seed(seed as i64);
                     Box::new(p)

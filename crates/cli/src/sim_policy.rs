@@ -14,9 +14,10 @@ pub struct CheckpointPolicy {
 }
 
 impl CheckpointPolicy {
-    pub fn load(dir: &Path) -> Result<Self> {
+    /// The checkpoint `dir` on `device`, computing in `kind`.
+    pub fn load(dir: &Path, device: tch::Device, kind: tch::Kind) -> Result<Self> {
         let ckpt = runtime::checkpoint::resolve(dir)?;
-        let loaded = LoadedPolicy::load(&ckpt, tch::Device::Cpu)?;
+        let loaded = LoadedPolicy::load_as(&ckpt, device, kind)?;
         let cameras = loaded
             .inputs
             .cameras

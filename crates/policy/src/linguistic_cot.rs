@@ -41,7 +41,9 @@ impl AuxDecoder {
             Qwen3Lm::new(vs.root(), self.lm.config())?
         };
         vs.copy(&self.vs)?;
-        Ok(Self::frozen(vs, lm))
+        let mut copy = Self::frozen(vs, lm);
+        copy.set_activation_checkpointing(self.lm.model.activation_checkpointing());
+        Ok(copy)
     }
 
     pub fn width(&self) -> i64 {

@@ -87,6 +87,8 @@ pub struct DualCotPolicy {
     pub config: PolicyConfig,
     pub tokens: PromptTokens,
     device: Device,
+    /// See [`Self::set_activation_checkpointing`].
+    activation_checkpointing: bool,
 }
 
 impl DualCotPolicy {
@@ -156,6 +158,7 @@ impl DualCotPolicy {
             config,
             tokens,
             device,
+            activation_checkpointing: false,
         };
         policy.apply_freezing();
         Ok(policy)
@@ -176,6 +179,7 @@ impl DualCotPolicy {
         };
         copy.vs.set_kind(self.vs.kind());
         copy.vs.copy(&self.vs)?;
+        copy.set_activation_checkpointing(self.activation_checkpointing);
         Ok(copy)
     }
 
@@ -201,6 +205,7 @@ impl DualCotPolicy {
     /// block, text decoder layer and DiT block keeps only its inputs during a training forward
     /// and is recomputed during backward. Same numbers, less memory, one more forward.
     pub fn set_activation_checkpointing(&mut self, on: bool) {
+        self.activation_checkpointing = on;
         self.vlm.set_activation_checkpointing(on);
         self.head.set_activation_checkpointing(on);
     }

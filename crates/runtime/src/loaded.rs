@@ -17,7 +17,7 @@ use models::qwen3_vl::Qwen3VlConfig;
 use policy::sequence::PromptTokens;
 use policy::{DualCotPolicy, ImageInput, Observation, PolicyConfig};
 use std::path::Path;
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
 
 /// One observation for [`LoadedPolicy::act_batch`]: raw camera frames (any size), the
 /// instruction, and the proprio state in the dataset's units.
@@ -38,7 +38,14 @@ pub struct LoadedPolicy {
 }
 
 impl LoadedPolicy {
+    /// The checkpoint in f32 on `device`.
     pub fn load(dir: &Path, device: Device) -> Result<Self> {
+        Self::load_as(dir, device, Kind::Float)
+    }
+
+    /// The checkpoint on `device` with its weights (and so its compute) in `kind`: bf16 for
+    /// mixed-precision inference; checkpoints hold f32 weights whatever trained them.
+    pub fn load_as(dir: &Path, device: Device, kind: Kind) -> Result<Self> {
         let read = |name: &str| -> Result<String> {
             let p = dir.join(name);
             std::fs::read_to_string(&p).map_err(|e| RuntimeError::io(&p, e))
@@ -81,7 +88,11 @@ impl LoadedPolicy {
             pc,
             device,
         )?;
+        let mut policy = policy;
         Weights::open(&dir.join(POLICY_WEIGHTS))?.load_into(&policy.vs, "", |_| vec![])?;
+        if kind != Kind::Float {
+            policy.vs.set_kind(kind);
+        }
         let stats = NormalizationStats::load(dir.join(NORMALIZATION))
             .map_err(|e| RuntimeError::Input(e.to_string()))?;
         let action = stats

@@ -117,8 +117,7 @@ pub fn write_checkpoint_files(
     state: &TrainerState,
     extra: &[(&str, &[u8])],
 ) -> Result<()> {
-    let mut vars: Vec<(String, tch::Tensor)> = vs.variables().into_iter().collect();
-    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    let vars = weights_to_save(vs, optimizer)?;
     let named: Vec<(&str, &tch::Tensor)> = vars.iter().map(|(k, t)| (k.as_str(), t)).collect();
     match ema {
         Some(ema) => {
@@ -156,6 +155,26 @@ pub fn write_checkpoint_files(
     )?)
 }
 
+/// The policy's weights as a checkpoint keeps them, sorted by name, all f32: the optimizer's
+/// f32 master weights where it keeps them (mixed precision), the model's own otherwise (frozen
+/// ones widened from the kind they were computed in).
+fn weights_to_save(vs: &VarStore, optimizer: &AdamW) -> Result<Vec<(String, tch::Tensor)>> {
+    let mut vars = vs
+        .variables()
+        .into_iter()
+        .map(|(name, t)| {
+            let t = match optimizer.master_of(&name) {
+                Some(master) => master.shallow_clone(),
+                None if t.kind() == tch::Kind::BFloat16 => t.f_to_kind(tch::Kind::Float)?,
+                None => t,
+            };
+            Ok((name, t))
+        })
+        .collect::<Result<Vec<_>>>()?;
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    Ok(vars)
+}
+
 /// Restores weights, optimizer moments and trainer state from a checkpoint directory, and the
 /// weights' EMA when `ema` is given (from a checkpoint written without one, the average
 /// restarts at the restored weights).
@@ -176,6 +195,15 @@ pub fn restore(
         _ => dir.join(POLICY_WEIGHTS),
     };
     Weights::open(&raw)?.load_into(vs, "", |_| vec![])?;
+    if optimizer.has_masters() {
+        // the f32 weights themselves, not their rounding to the model's bf16
+        optimizer
+            .load_masters(&read_safetensors(&raw)?)
+            .map_err(|e| TrainError::Checkpoint {
+                path: raw.clone(),
+                message: e.to_string(),
+            })?;
+    }
     if let Some(ema) = ema {
         let updates = state.extra["ema_updates"].as_u64().unwrap_or(0);
         let saved = read_safetensors(&dir.join(POLICY_WEIGHTS))?;

@@ -74,6 +74,50 @@ pub struct ModelSection {
     pub lambda_lin: Option<f64>,
     #[serde(default)]
     pub lambda_act: Option<f64>,
+    /// `none` keeps every activation for backward; `layers` keeps only the input of each vision
+    /// block, text decoder layer, DiT block and aux-LM layer and recomputes the layer during
+    /// backward (the same gradients, about one more forward of time, a fraction of the
+    /// activation memory).
+    #[serde(default)]
+    pub activation_checkpointing: ActivationCheckpointing,
+}
+
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActivationCheckpointing {
+    #[default]
+    None,
+    Layers,
+}
+
+/// The arithmetic of training (`optim.precision`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Precision {
+    /// Everything in f32.
+    #[default]
+    F32,
+    /// Forward and backward in bf16 (weights and activations; the frozen aux LM and teacher
+    /// too), loss terms in f32, f32 master weights and moments in the optimizer, gradients
+    /// summed and clipped in f32. Checkpoints hold the f32 master weights.
+    Bf16Mixed,
+}
+
+impl Precision {
+    /// The kind the model computes in.
+    pub fn compute_kind(self) -> tch::Kind {
+        match self {
+            Self::F32 => tch::Kind::Float,
+            Self::Bf16Mixed => tch::Kind::BFloat16,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::Bf16Mixed => "bf16-mixed",
+        }
+    }
 }
 
 impl ModelSection {
@@ -244,6 +288,9 @@ pub struct OptimSection {
     /// `policy.safetensors` and the raw weights in `train_weights.safetensors`. Off when absent.
     #[serde(default)]
     pub ema_decay: Option<f64>,
+    /// `f32` (default) or `bf16-mixed` (see [`Precision`]).
+    #[serde(default)]
+    pub precision: Precision,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -346,6 +393,14 @@ impl TrainConfig {
             return Err(format!(
                 "optim.data_parallel must be positive and divide optim.batch_size ({}), got {}",
                 o.batch_size, o.data_parallel
+            ));
+        }
+        if o.precision == Precision::Bf16Mixed && o.data_parallel > 1 {
+            return Err(format!(
+                "optim.precision = \"bf16-mixed\" sums gradients in f32 on one copy of the model; \
+                 optim.data_parallel = {} adds the CPU replicas' gradients in the model's bf16: set \
+                 optim.data_parallel = 1 (use optim.grad_accumulation for larger batches)",
+                o.data_parallel
             ));
         }
         if let Some(m) = o.minutes.filter(|m| !(m.is_finite() && *m > 0.0)) {

@@ -5,10 +5,16 @@ use crate::config::TeacherSection;
 use crate::{Result, TrainError};
 use models::da3::{Da3Preprocessor, ResizeMethod};
 use policy::da3_teacher::{Da3Teacher, Da3TeacherConfig};
-use tch::Device;
+use tch::{Device, Kind};
 
 /// The teacher of a `Da3` section for frames of the dataset feature shape `[H, W, C]`.
-pub fn teacher(section: &TeacherSection, shape: &[i64], device: Device) -> Result<Da3Teacher> {
+/// The encoder's weights and compute are in `kind` (features come out f32).
+pub fn teacher(
+    section: &TeacherSection,
+    shape: &[i64],
+    device: Device,
+    kind: Kind,
+) -> Result<Da3Teacher> {
     let TeacherSection::Da3 {
         checkpoint,
         camera,
@@ -28,6 +34,7 @@ pub fn teacher(section: &TeacherSection, shape: &[i64], device: Device) -> Resul
         }
     };
     let mut cfg = Da3TeacherConfig::new(checkpoint, frame);
+    cfg.kind = kind;
     cfg.layers = layer.as_ref().map(|l| l.to_vec()).unwrap_or_default();
     let method: ResizeMethod = match resize {
         Some(m) => m
@@ -102,7 +109,7 @@ camera = "cam"
 resize = "stretch""#,
         )
         .unwrap();
-        let e = teacher(&section, &[64, 64, 3], Device::Cpu)
+        let e = teacher(&section, &[64, 64, 3], Device::Cpu, Kind::Float)
             .err()
             .unwrap()
             .to_string();
@@ -110,7 +117,7 @@ resize = "stretch""#,
             e.contains("model.teacher.resize") && e.contains("stretch"),
             "{e}"
         );
-        let e = teacher(&section, &[64], Device::Cpu)
+        let e = teacher(&section, &[64], Device::Cpu, Kind::Float)
             .err()
             .unwrap()
             .to_string();

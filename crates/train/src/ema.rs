@@ -22,17 +22,26 @@ impl Ema {
     /// Starts the average at the current values of `params` (name, tensor); `decay` in (0, 1).
     /// Parameters that do not require grad (frozen) are left out: they never change.
     pub fn new(params: &[(String, Tensor, usize)], decay: f64) -> Result<Self> {
+        let trained = params
+            .iter()
+            .filter(|(_, t, _)| t.requires_grad())
+            .map(|(name, t, _)| (name.clone(), t.shallow_clone()))
+            .collect();
+        Self::over(trained, decay)
+    }
+
+    /// Starts the average of exactly `weights` (name, the f32 tensor the optimizer moves: the
+    /// master weights under mixed precision) at their current values.
+    pub fn over(weights: Vec<(String, Tensor)>, decay: f64) -> Result<Self> {
         if !(decay > 0.0 && decay < 1.0) {
             return Err(TrainError::Input(format!(
                 "optim.ema_decay must be in (0, 1), got {decay}"
             )));
         }
         let mut out = Vec::new();
-        for (name, t, _) in params {
-            if t.requires_grad() {
-                let avg = t.detach().f_to_kind(Kind::Float)?.copy();
-                out.push((name.clone(), t.shallow_clone(), avg));
-            }
+        for (name, t) in weights {
+            let avg = t.detach().f_to_kind(Kind::Float)?.copy();
+            out.push((name, t, avg));
         }
         out.sort_by(|a, b| a.0.cmp(&b.0));
         Ok(Self {

@@ -4,6 +4,11 @@
 //! m ← β₁m + (1−β₁)g, v ← β₂v + (1−β₂)g², p ← p − lr·( m̂/(√v̂ + ε) + λ·p ), with bias-corrected
 //! m̂, v̂ and decoupled weight decay λ (not applied to 1-D parameters: norms, biases, queries'
 //! scales).
+//!
+//! Mixed precision (`optim.precision = "bf16-mixed"`): the model computes with bf16 weights and
+//! the optimizer keeps f32 master weights ([`AdamW::keep_f32_masters`]); the update reads the
+//! gradients in f32 (summed over micro-batches in an f32 buffer when there are several), moves
+//! the masters, and rounds them into the model's weights. Moments are f32 either way.
 
 use crate::fused_cpu::{self, AdamWCoefficients, AdamWItem, RawF32};
 use crate::{Result, TrainError};
@@ -63,10 +68,24 @@ impl AdamWConfig {
 
 struct Param {
     name: String,
+    /// The model's weights, which the forward reads (f32, or bf16 under mixed precision).
     tensor: Tensor,
     group: usize,
+    /// The f32 weights the update moves when `tensor` is in a lower precision; `tensor` is
+    /// their rounding.
+    master: Option<Tensor>,
+    /// The f32 sum of the micro-batches' gradients so far (mixed precision with several
+    /// micro-batches per step).
+    acc: Option<Tensor>,
     m: Tensor,
     v: Tensor,
+}
+
+impl Param {
+    /// The f32 weights the update moves.
+    fn weights(&self) -> &Tensor {
+        self.master.as_ref().unwrap_or(&self.tensor)
+    }
 }
 
 pub struct AdamW {
@@ -76,6 +95,9 @@ pub struct AdamW {
     pub step: u64,
     /// Update contiguous f32 CPU parameters with [`fused_cpu`]'s loops instead of tensor ops.
     fused_cpu: bool,
+    /// The clipping factor for the gradients of master-weight parameters, applied as the
+    /// update reads them (their bf16 gradients are not scaled in place).
+    master_grad_scale: f64,
 }
 
 impl AdamW {
@@ -98,6 +120,8 @@ impl AdamW {
                 name,
                 tensor,
                 group,
+                master: None,
+                acc: None,
                 m,
                 v,
             });
@@ -107,7 +131,99 @@ impl AdamW {
             params: out,
             step: 0,
             fused_cpu: true,
+            master_grad_scale: 1.0,
         })
+    }
+
+    /// Keeps f32 master weights, copied from the parameters' current (f32) values: call it
+    /// before casting the model to bf16, so the masters start exact.
+    pub fn keep_f32_masters(&mut self) -> Result<()> {
+        for p in &mut self.params {
+            if p.master.is_none() {
+                if p.tensor.kind() != Kind::Float {
+                    return Err(TrainError::Input(format!(
+                        "parameter `{}` is already {:?}: master weights are copied from f32",
+                        p.name,
+                        p.tensor.kind()
+                    )));
+                }
+                let mut master = p.tensor.f_zeros_like()?;
+                master.f_copy_(&p.tensor.detach())?;
+                p.master = Some(master);
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether the optimizer keeps f32 master weights (mixed precision).
+    pub fn has_masters(&self) -> bool {
+        self.params.iter().any(|p| p.master.is_some())
+    }
+
+    /// The f32 weights the optimizer moves, by name (the masters under mixed precision, else
+    /// the parameters): what a checkpoint saves and an EMA averages.
+    pub fn trained_weights(&self) -> Vec<(String, Tensor)> {
+        self.params
+            .iter()
+            .map(|p| (p.name.clone(), p.weights().shallow_clone()))
+            .collect()
+    }
+
+    /// The f32 master weights of `name`, when it has them.
+    pub fn master_of(&self, name: &str) -> Option<&Tensor> {
+        self.params
+            .iter()
+            .find(|p| p.name == name)
+            .and_then(|p| p.master.as_ref())
+    }
+
+    /// Adds the model's (bf16) gradients of the master-weight parameters into their f32
+    /// buffers and zeroes them: call after each micro-batch's backward when a step has
+    /// several, so the sum is taken in f32.
+    pub fn accumulate_micro_batch(&mut self) -> Result<()> {
+        let _guard = tch::no_grad_guard();
+        for p in self.params.iter_mut().filter(|p| p.master.is_some()) {
+            let mut g = p.tensor.grad();
+            if !g.defined() {
+                continue;
+            }
+            let g32 = g.f_to_kind(Kind::Float)?;
+            match &mut p.acc {
+                Some(acc) => {
+                    let _ = acc.f_add_(&g32)?;
+                }
+                None => p.acc = Some(g32),
+            }
+            let _ = g.f_zero_()?;
+        }
+        Ok(())
+    }
+
+    /// A master-weight parameter's gradient in f32: its accumulated sum, or its gradient
+    /// widened; `None` when it got none.
+    fn master_grad(p: &Param) -> Result<Option<Tensor>> {
+        if let Some(acc) = &p.acc {
+            return Ok(Some(acc.shallow_clone()));
+        }
+        let g = p.tensor.grad();
+        Ok(if g.defined() {
+            Some(g.f_to_kind(Kind::Float)?)
+        } else {
+            None
+        })
+    }
+
+    /// Replaces the master weights with saved f32 ones (a resumed run); every master must be
+    /// present with its shape.
+    pub fn load_masters(&mut self, saved: &HashMap<String, Tensor>) -> Result<()> {
+        let _guard = tch::no_grad_guard();
+        for p in &mut self.params {
+            if let Some(master) = &mut p.master {
+                let t = saved_like(saved, &p.name, master, "the f32 weights")?;
+                let _ = master.f_copy_(&t)?;
+            }
+        }
+        Ok(())
     }
 
     /// Whether CPU f32 parameters are updated by one fused loop each (the default) or by
@@ -129,25 +245,36 @@ impl AdamW {
         self.params.iter().map(|p| p.name.as_str())
     }
 
-    pub fn zero_grad(&self) {
-        for p in &self.params {
+    pub fn zero_grad(&mut self) {
+        for p in &mut self.params {
             let mut g = p.tensor.grad();
             if g.defined() {
                 let _ = g.zero_();
             }
+            p.acc = None;
         }
+        self.master_grad_scale = 1.0;
     }
 
     /// Global L2 norm of all gradients; scales them down to `max` when above it. Returns the
     /// norm before clipping.
-    pub fn clip_grad_norm(&self, max: Option<f64>) -> Result<f64> {
+    ///
+    /// The norm is read from the device once (the per-tensor sums stay on it until then), so
+    /// a CUDA step does not wait on the host per gradient.
+    pub fn clip_grad_norm(&mut self, max: Option<f64>) -> Result<f64> {
         let _guard = tch::no_grad_guard();
-        let grads: Vec<Tensor> = self
-            .params
-            .iter()
-            .map(|p| p.tensor.grad())
-            .filter(Tensor::defined)
-            .collect();
+        let mut grads: Vec<Tensor> = Vec::new();
+        let mut master_grads: Vec<Tensor> = Vec::new();
+        for p in &self.params {
+            if p.master.is_some() {
+                master_grads.extend(Self::master_grad(p)?);
+            } else {
+                let g = p.tensor.grad();
+                if g.defined() {
+                    grads.push(g);
+                }
+            }
+        }
         let (raw, other): (Vec<&Tensor>, Vec<&Tensor>) = grads
             .iter()
             .partition(|g| self.fused_cpu && RawF32::of(g).is_some());
@@ -155,12 +282,21 @@ impl AdamW {
         // SAFETY: `grads` keeps every gradient alive; each is a separate tensor, and nothing
         // else touches them during the call
         let mut sq = unsafe { fused_cpu::sum_of_squares(raw_views()) };
-        for g in &other {
-            sq += g
-                .f_to_kind(Kind::Double)?
-                .f_square()?
+        let sums = other
+            .iter()
+            .copied()
+            .chain(&master_grads)
+            .map(|g| {
+                g.f_to_kind(Kind::Double)?
+                    .f_square()?
+                    .f_sum(Kind::Double)?
+                    .f_to_device(tch::Device::Cpu)
+            })
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        if !sums.is_empty() {
+            sq += Tensor::f_stack(&sums, 0)?
                 .f_sum(Kind::Double)?
-                .double_value(&[]);
+                .f_double_value(&[])?;
         }
         let norm = sq.sqrt();
         if let Some(max) = max {
@@ -172,6 +308,7 @@ impl AdamW {
                 for g in other {
                     let _ = g.shallow_clone().f_mul_scalar_(scale)?;
                 }
+                self.master_grad_scale = scale;
             }
         }
         Ok(norm)
@@ -187,11 +324,8 @@ impl AdamW {
         // the gradients are held here until the fused loops have returned
         let mut grads = Vec::with_capacity(self.params.len());
         let mut fused = Vec::with_capacity(self.params.len());
+        let master_grad_scale = std::mem::replace(&mut self.master_grad_scale, 1.0);
         for p in &mut self.params {
-            let g = p.tensor.grad();
-            if !g.defined() {
-                continue;
-            }
             let group = &self.cfg.groups[p.group];
             let lr = group.lr * lr_factor;
             let weight_decay = if group.weight_decay > 0.0 && p.tensor.dim() > 1 {
@@ -199,6 +333,26 @@ impl AdamW {
             } else {
                 0.0
             };
+            let coef = AdamWCoefficients {
+                beta1: b1 as f32,
+                beta2: b2 as f32,
+                one_minus_beta1: (1.0 - b1) as f32,
+                one_minus_beta2: (1.0 - b2) as f32,
+                eps: eps as f32,
+                c1: c1 as f32,
+                c2: c2 as f32,
+                lr: lr as f32,
+                weight_decay: weight_decay as f32,
+            };
+            let hyper = (b1, b2, eps, lr, weight_decay);
+            if p.master.is_some() {
+                Self::step_master(p, master_grad_scale, coef, (c1, c2, hyper), self.fused_cpu)?;
+                continue;
+            }
+            let g = p.tensor.grad();
+            if !g.defined() {
+                continue;
+            }
             if self.fused_cpu {
                 let raw = (
                     RawF32::of(&p.tensor),
@@ -224,41 +378,15 @@ impl AdamW {
                         grad,
                         m,
                         v,
-                        coef: AdamWCoefficients {
-                            beta1: b1 as f32,
-                            beta2: b2 as f32,
-                            one_minus_beta1: (1.0 - b1) as f32,
-                            one_minus_beta2: (1.0 - b2) as f32,
-                            eps: eps as f32,
-                            c1: c1 as f32,
-                            c2: c2 as f32,
-                            lr: lr as f32,
-                            weight_decay: weight_decay as f32,
-                        },
+                        coef,
                     });
                     grads.push(g);
                     continue;
                 }
             }
             let g = g.f_to_kind(Kind::Float)?;
-            p.m = p.m.f_mul_scalar(b1)?.f_add(&g.f_mul_scalar(1.0 - b1)?)?;
-            p.v =
-                p.v.f_mul_scalar(b2)?
-                    .f_add(&g.f_square()?.f_mul_scalar(1.0 - b2)?)?;
-            let mut update =
-                p.m.f_div_scalar(c1)?
-                    .f_div(&p.v.f_div_scalar(c2)?.f_sqrt()?.f_add_scalar(eps)?)?;
-            if weight_decay > 0.0 {
-                update = update.f_add(
-                    &p.tensor
-                        .f_to_kind(Kind::Float)?
-                        .f_mul_scalar(weight_decay)?,
-                )?;
-            }
-            let new = p
-                .tensor
-                .f_to_kind(Kind::Float)?
-                .f_sub(&update.f_mul_scalar(lr)?)?;
+            let w = p.tensor.f_to_kind(Kind::Float)?;
+            let new = adamw_tensor_ops(&w, &g, &mut p.m, &mut p.v, (c1, c2), hyper)?;
             p.tensor.f_copy_(&new.f_to_kind(p.tensor.kind())?)?;
         }
         // SAFETY: parameters, moments and the gradients in `grads` are live, distinct tensors
@@ -266,6 +394,65 @@ impl AdamW {
         // else runs on them until this returns
         unsafe { fused_cpu::adamw(fused) };
         drop(grads);
+        Ok(())
+    }
+
+    /// One update of a master-weight parameter: its f32 gradient (times the clipping factor)
+    /// moves the master, fused on the CPU, and the model's weights become the master rounded.
+    /// `tensor_ops` = (c₁, c₂, hyper-parameters) for the tensor-op path.
+    fn step_master(
+        p: &mut Param,
+        grad_scale: f64,
+        coef: AdamWCoefficients,
+        tensor_ops: (f64, f64, Hyper),
+        fused: bool,
+    ) -> Result<()> {
+        let Some(mut g) = Self::master_grad(p)? else {
+            return Ok(());
+        };
+        if grad_scale != 1.0 {
+            g = g.f_mul_scalar(grad_scale)?;
+        }
+        let g = g.f_contiguous()?;
+        let Some(master) = p.master.as_ref().map(Tensor::shallow_clone) else {
+            return Ok(());
+        };
+        let raw = (
+            RawF32::of(&master),
+            RawF32::of(&g),
+            RawF32::of(&p.m),
+            RawF32::of(&p.v),
+        );
+        match raw {
+            (Some(param), Some(grad), Some(m), Some(v)) if fused => {
+                let n = param.len();
+                if grad.len() != n || m.len() != n || v.len() != n {
+                    return Err(TrainError::Input(format!(
+                        "parameter `{}` has {n} values but its gradient / moments have {} / {} / {}",
+                        p.name,
+                        grad.len(),
+                        m.len(),
+                        v.len()
+                    )));
+                }
+                let item = AdamWItem {
+                    param,
+                    grad,
+                    m,
+                    v,
+                    coef,
+                };
+                // SAFETY: master, gradient and moments are live, distinct tensors held here
+                // until the call returns
+                unsafe { fused_cpu::adamw(vec![item]) };
+            }
+            _ => {
+                let (c1, c2, hyper) = tensor_ops;
+                let new = adamw_tensor_ops(&master, &g, &mut p.m, &mut p.v, (c1, c2), hyper)?;
+                master.shallow_clone().f_copy_(&new)?;
+            }
+        }
+        p.tensor.f_copy_(&master.f_to_kind(p.tensor.kind())?)?;
         Ok(())
     }
 
@@ -298,6 +485,32 @@ impl AdamW {
         self.step = step;
         Ok(())
     }
+}
+
+/// AdamW's hyper-parameters for one parameter: (β₁, β₂, ε, lr, λ).
+type Hyper = (f64, f64, f64, f64, f64);
+
+/// AdamW as libtorch ops on f32 weights `w` and gradient `g` with bias corrections
+/// `(c₁, c₂)`, updating the moments; returns the new weights.
+fn adamw_tensor_ops(
+    w: &Tensor,
+    g: &Tensor,
+    m: &mut Tensor,
+    v: &mut Tensor,
+    (c1, c2): (f64, f64),
+    (b1, b2, eps, lr, weight_decay): Hyper,
+) -> Result<Tensor> {
+    *m = m.f_mul_scalar(b1)?.f_add(&g.f_mul_scalar(1.0 - b1)?)?;
+    *v = v
+        .f_mul_scalar(b2)?
+        .f_add(&g.f_square()?.f_mul_scalar(1.0 - b2)?)?;
+    let mut update = m
+        .f_div_scalar(c1)?
+        .f_div(&v.f_div_scalar(c2)?.f_sqrt()?.f_add_scalar(eps)?)?;
+    if weight_decay > 0.0 {
+        update = update.f_add(&w.f_mul_scalar(weight_decay)?)?;
+    }
+    Ok(w.f_sub(&update.f_mul_scalar(lr)?)?)
 }
 
 /// `saved[key]` as an f32 tensor on `like`'s device, checked to have `like`'s shape; errors name

@@ -63,11 +63,16 @@ pub fn train_step(
         draws.push(models.policy.flow_draws(targets)?);
     }
     let per_round = 1 + replicas.map_or(0, Replicas::len);
+    // bf16 gradients of several micro-batches are summed in the optimizer's f32 buffers
+    let accumulate_in_f32 = opt.has_masters() && micro_batches.len() > 1;
     let mut results: Vec<MicroBatchLosses> = Vec::with_capacity(micro_batches.len());
     let mut draws = draws.into_iter();
     for round in micro_batches.chunks(per_round) {
         let round_draws: Vec<FlowDraws> = draws.by_ref().take(round.len()).collect();
         results.extend(run_round(models, round, round_draws, n)?);
+        if accumulate_in_f32 {
+            opt.accumulate_micro_batch()?;
+        }
         if results.iter().any(|r| !r.total.is_finite()) {
             break;
         }

@@ -7,7 +7,7 @@
 //! and in the functions it calls ([`crate::step`], [`crate::micro_batch`]), not in the loop.
 
 use crate::checkpoint::{restore, TrainerState};
-use crate::config::OptimSection;
+use crate::config::{OptimSection, Precision};
 use crate::ema::Ema;
 use crate::optim::{AdamW, AdamWConfig, GroupConfig};
 use crate::params::policy_parameters;
@@ -33,6 +33,8 @@ pub struct Trainer {
     pub schedule: Schedule,
     step_cfg: StepConfig,
     max_nan_steps: u64,
+    /// The arithmetic of the steps (`optim.precision`), recorded in checkpoints.
+    pub precision: Precision,
     /// Steps taken so far (applied or skipped).
     pub steps: u64,
     /// Steps skipped for a NaN/Inf loss or gradient.
@@ -44,7 +46,14 @@ pub struct Trainer {
 impl Trainer {
     /// The optimizer of `o` over `policy`'s parameters (groups VLM, CoT streams, action head),
     /// its warm-up + cosine schedule and the weights' EMA, at step 0.
-    pub fn new(policy: DualCotPolicy, aux: Option<AuxDecoder>, o: &OptimSection) -> Result<Self> {
+    ///
+    /// With `optim.precision = "bf16-mixed"` the optimizer first copies the f32 weights as its
+    /// masters, then the policy and the aux LM are cast to bf16.
+    pub fn new(
+        mut policy: DualCotPolicy,
+        mut aux: Option<AuxDecoder>,
+        o: &OptimSection,
+    ) -> Result<Self> {
         let group = |lr| GroupConfig {
             lr,
             weight_decay: o.weight_decay,
@@ -55,9 +64,18 @@ impl Trainer {
             eps: 1e-8,
             groups: vec![group(o.lr_vlm), group(o.lr_cot), group(o.lr_head)],
         };
-        let params = policy_parameters(&policy);
-        let ema = o.ema_decay.map(|d| Ema::new(&params, d)).transpose()?;
-        let opt = AdamW::new(params, opt_cfg)?;
+        let mut opt = AdamW::new(policy_parameters(&policy), opt_cfg)?;
+        if o.precision == Precision::Bf16Mixed {
+            opt.keep_f32_masters()?;
+            policy.vs.set_kind(o.precision.compute_kind());
+            if let Some(a) = aux.as_mut() {
+                a.vs.set_kind(o.precision.compute_kind());
+            }
+        }
+        let ema = o
+            .ema_decay
+            .map(|d| Ema::over(opt.trained_weights(), d))
+            .transpose()?;
         Ok(Self {
             policy,
             aux,
@@ -74,6 +92,7 @@ impl Trainer {
                 max_grad_norm: o.max_grad_norm,
             },
             max_nan_steps: o.max_nan_steps,
+            precision: o.precision,
             steps: 0,
             nan_steps: 0,
             last_loss: f64::NAN,
@@ -169,6 +188,7 @@ impl Trainer {
                 "optimizer_step": self.opt.step,
                 "budget_total_steps": budget_total,
                 "ema_updates": self.ema.as_ref().map_or(0, |e| e.updates),
+                "precision": self.precision.name(),
             }),
         }
     }

@@ -712,3 +712,109 @@ fn plots_show_the_logged_curves() {
     let moved = image::open(out.join(LOSS_PLOT)).unwrap().to_rgb8();
     assert_ne!(moved, loss);
 }
+
+/// The setup's policy and aux LM in bf16, with `opt` keeping the f32 masters (what
+/// `optim.precision = "bf16-mixed"` does).
+fn to_bf16_mixed(s: &mut Setup, opt: &mut AdamW) {
+    opt.keep_f32_masters().unwrap();
+    s.policy.vs.set_kind(Kind::BFloat16);
+    s.aux.vs.set_kind(Kind::BFloat16);
+}
+
+#[test]
+fn bf16_mixed_trains_f32_masters_and_resumes_exactly() {
+    let _rng = RNG.lock().unwrap_or_else(|e| e.into_inner());
+    let f32_losses = {
+        let s = setup(1);
+        let mut opt = optimizer(&s.policy);
+        run(&s, &mut opt, 0..3)
+    };
+    let mut a = setup(1);
+    let mut opt_a = optimizer(&a.policy);
+    to_bf16_mixed(&mut a, &mut opt_a);
+    let full = run(&a, &mut opt_a, 0..6);
+    println!("f32 {f32_losses:?}\nbf16-mixed {full:?}");
+    for (k, (b, f)) in full.iter().zip(&f32_losses).enumerate() {
+        assert!(
+            (b - f).abs() <= 0.03 * f.abs(),
+            "step {k}: bf16-mixed loss {b} vs f32 {f}"
+        );
+    }
+    // the model computes in bf16 (the VLM's hidden states, the DiT's velocity)
+    let enc = a.policy.encode(&a.obs).unwrap();
+    assert_eq!(enc.h_vlm.kind(), Kind::BFloat16);
+    let ctx = a.policy.action_head().context(&enc.h_vlm, Some(&enc.mask)).unwrap();
+    let t = Tensor::full([2], 0.5, (Kind::Float, Device::Cpu));
+    let noisy = Tensor::zeros([2, 4, 7], (Kind::Float, Device::Cpu));
+    let states = Tensor::zeros([2, 8], (Kind::Float, Device::Cpu));
+    let v = a.policy.action_head().velocity(&ctx, &noisy, &t, Some(&states)).unwrap();
+    assert_eq!(v.kind(), Kind::BFloat16);
+    // the model computes in bf16; the optimizer moved f32 masters, of which it is the rounding
+    let (mut finer, mut checked) = (0, 0);
+    for (name, t, _) in policy_parameters(&a.policy) {
+        if !t.requires_grad() {
+            continue;
+        }
+        assert_eq!(t.kind(), Kind::BFloat16, "{name}");
+        let master = opt_a.master_of(&name).unwrap();
+        assert_eq!(master.kind(), Kind::Float, "{name}");
+        let rounded = master.to_kind(Kind::BFloat16);
+        assert!(rounded.equal(&t), "{name}: the weights are not the master rounded");
+        if !rounded.to_kind(Kind::Float).equal(master) {
+            finer += 1;
+        }
+        checked += 1;
+    }
+    assert!(
+        finer * 2 > checked,
+        "only {finer} of {checked} masters hold more than bf16 precision"
+    );
+
+    // interrupted after 3 steps, checkpointed with the f32 masters, resumed exactly
+    let out = scratch("resume-bf16");
+    let ckpt = Checkpointer::new(&out, 2);
+    let mut b = setup(1);
+    let mut opt_b = optimizer(&b.policy);
+    to_bf16_mixed(&mut b, &mut opt_b);
+    assert_eq!(run(&b, &mut opt_b, 0..3), full[..3]);
+    let config = serde_json::to_value(&b.policy.config).unwrap();
+    let state = TrainerState {
+        step: 3,
+        extra: serde_json::json!({}),
+    };
+    let dir = ckpt.save(&b.policy.vs, &config, &opt_b, &state).unwrap();
+    let saved = models::checkpoint::read_safetensors(&dir.join(POLICY_WEIGHTS)).unwrap();
+    for (name, _) in opt_b.trained_weights() {
+        let t = &saved[&name];
+        assert_eq!(t.kind(), Kind::Float, "{name} saved as {:?}", t.kind());
+        assert!(t.equal(opt_b.master_of(&name).unwrap()), "{name}: not the master");
+    }
+    drop(b);
+    let mut c = setup(99);
+    let mut opt_c = optimizer(&c.policy);
+    to_bf16_mixed(&mut c, &mut opt_c);
+    let state = restore(&dir, &c.policy.vs, &mut opt_c, None).unwrap();
+    let rest = run(&c, &mut opt_c, state.step..6);
+    assert_eq!(rest, full[3..], "the resumed bf16-mixed run repeats the losses");
+}
+
+#[test]
+fn bf16_gradients_of_micro_batches_are_summed_in_f32() {
+    // 1 + 2⁻⁹ is 1 in bf16 (8 significant bits): summed in bf16 the second micro-batch's
+    // gradient would vanish
+    let w = Tensor::zeros([4], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+    let mut opt = AdamW::new(vec![("w".into(), w.shallow_clone(), 0)], adamw_config(&[(0.1, 0.0)]))
+        .unwrap();
+    opt.keep_f32_masters().unwrap();
+    let w16 = w.detach().to_kind(Kind::BFloat16).set_requires_grad(true);
+    let _ = w.shallow_clone().set_data(&w16);
+    assert_eq!(w.kind(), Kind::BFloat16);
+    for g in [1.0, 1.0 / 512.0] {
+        (&w * g).sum(Kind::Float).backward();
+        opt.accumulate_micro_batch().unwrap();
+        assert_eq!(w.grad().abs().sum(Kind::Float).double_value(&[]), 0.0);
+    }
+    let norm = opt.clip_grad_norm(None).unwrap();
+    let want = 2.0 * (1.0 + 1.0 / 512.0);
+    assert!((norm - want).abs() < 1e-6, "norm {norm}, want {want}");
+}

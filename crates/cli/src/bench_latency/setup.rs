@@ -62,7 +62,7 @@ impl Setup {
                 }
                 Some(dir) => {
                     let dir = runtime::checkpoint::resolve(dir)?;
-                    let loaded = LoadedPolicy::load(&dir, device)
+                    let loaded = LoadedPolicy::load_as(&dir, device, kind)
                         .with_context(|| format!("loading the checkpoint {}", dir.display()))?;
                     let obs = checkpoint_observation(&loaded, args.images)?;
                     let json = std::fs::read_to_string(dir.join(VLM_CONFIG))

@@ -293,6 +293,10 @@ impl TextModel {
         self.checkpoint_layers = on;
     }
 
+    pub fn activation_checkpointing(&self) -> bool {
+        self.checkpoint_layers
+    }
+
     /// Runs the stack on input embeddings `[B, L, d]` and returns the final-norm hidden states
     /// of all positions `[B, L, d]`.
     ///

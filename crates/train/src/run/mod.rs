@@ -16,7 +16,7 @@ mod train_loop;
 pub use outputs::{METRICS_FILE, RUN_CONFIG_FILE};
 
 use crate::checkpoint::Checkpointer;
-use crate::config::TrainConfig;
+use crate::config::{ActivationCheckpointing, TrainConfig};
 use crate::metrics::MetricsLog;
 use crate::teacher_cache::CacheStatus;
 use crate::trainer::Trainer;
@@ -64,7 +64,14 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         cot,
         device,
     )?;
-    let policy = model::build_policy(cfg, &data.ds, &vlm, cot, teacher.dims, aux.as_ref(), device)?;
+    let mut aux = aux;
+    let mut policy =
+        model::build_policy(cfg, &data.ds, &vlm, cot, teacher.dims, aux.as_ref(), device)?;
+    let checkpointing = cfg.model.activation_checkpointing == ActivationCheckpointing::Layers;
+    policy.set_activation_checkpointing(checkpointing);
+    if let Some(a) = aux.as_mut() {
+        a.set_activation_checkpointing(checkpointing);
+    }
     let preprocessor_json = vlm.preprocessor_json()?;
     let builder = model::batch_builder(
         cfg,

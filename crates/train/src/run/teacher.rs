@@ -2,13 +2,24 @@
 //! packed depth camera, Depth Anything 3 on a camera, or none), swapped for its feature cache
 //! when `data.teacher_cache` is on, and the cameras samples must be read with for it.
 
-use crate::config::{TeacherSection, TrainConfig};
+use crate::config::{Precision, TeacherSection, TrainConfig};
 use crate::teacher::{attach, CacheSpec, TeacherInput};
 use crate::teacher_cache::CacheStatus;
 use crate::{Result, TrainError};
 use data::dataset::LeRobotDataset;
 use policy::visual_cot::DepthPatchTeacher;
 use tch::Device;
+
+/// The teacher as its cache key names it: the config section, and the dtype a DA3 teacher
+/// computes in when it is not f32 (bf16 features are other numbers).
+fn cache_key_teacher(cfg: &TrainConfig) -> serde_json::Value {
+    let mut key = serde_json::to_value(&cfg.model.teacher).unwrap_or_default();
+    let da3 = matches!(cfg.model.teacher, Some(TeacherSection::Da3 { .. }));
+    if let (true, Some(obj)) = (da3 && cfg.optim.precision != Precision::F32, key.as_object_mut()) {
+        obj.insert("compute_dtype".into(), cfg.optim.precision.name().into());
+    }
+    key
+}
 
 pub struct RunTeacher {
     /// The teacher, or its cache in place of it.
@@ -50,7 +61,12 @@ impl RunTeacher {
                 let f = ds.info.feature(&ds.root, camera).map_err(input)?;
                 TeacherInput::Da3 {
                     camera: index,
-                    teacher: Box::new(crate::da3::teacher(section, &f.shape, device)?),
+                    teacher: Box::new(crate::da3::teacher(
+                        section,
+                        &f.shape,
+                        device,
+                        cfg.optim.precision.compute_kind(),
+                    )?),
                 }
             }
             None => TeacherInput::None,
@@ -63,7 +79,7 @@ impl RunTeacher {
                     .teacher_cache_dir
                     .clone()
                     .unwrap_or_else(|| cfg.output.dir.join("teacher_cache")),
-                teacher: serde_json::to_value(&cfg.model.teacher).unwrap_or_default(),
+                teacher: cache_key_teacher(cfg),
                 action: cfg.data.action.clone(),
                 workers: cfg.data.workers,
             };
