@@ -9,7 +9,15 @@ use crate::{ModelError, Result};
 use serde_json::{json, Value};
 use std::path::Path;
 
-pub const VL_PRESETS: &[&str] = &["tiny", "demo", "small", "qwen3vl-2b", "qwen3vl-4b"];
+pub const VL_PRESETS: &[&str] = &[
+    "tiny",
+    "demo",
+    "deep",
+    "small",
+    "qwen3vl-4b-2l",
+    "qwen3vl-2b",
+    "qwen3vl-4b",
+];
 pub const LM_PRESETS: &[&str] = &["tiny", "qwen3-0.6b"];
 
 /// A Qwen3-VL config by preset name.
@@ -70,6 +78,22 @@ fn vl_config(name: &str) -> Option<Value> {
         "demo" => (
             Text(512, 128, 256, 4, 4, 2, 32, [6, 5, 5]),
             Vision(4, 128, 256, 4, 8, 64, &[1, 3]),
+            TINY_TOKENS,
+        ),
+        // The demo's vocabulary and vision tower under a 12-layer, 256-wide text model: deep
+        // enough that activations dominate a training step's memory (what checkpointing and
+        // the memory plan are measured on).
+        "deep" => (
+            Text(512, 256, 768, 12, 4, 2, 64, [12, 10, 10]),
+            Vision(4, 128, 256, 4, 8, 64, &[1, 3]),
+            TINY_TOKENS,
+        ),
+        // Qwen3-VL-4B's widths (text 2560, vision 1024, its vocabulary) with 2 text layers and
+        // 2 vision blocks, and the tiny tokenizer's special ids so the fixtures' tokenizer
+        // drives it: every real shape of a 4B training step, at a size that trains on a CPU.
+        "qwen3vl-4b-2l" => (
+            Text(151936, 2560, 9728, 2, 32, 8, 128, [24, 20, 20]),
+            Vision(2, 1024, 4096, 16, 16, 2304, &[0, 1]),
             TINY_TOKENS,
         ),
         "small" => (

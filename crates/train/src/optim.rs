@@ -199,15 +199,16 @@ impl AdamW {
         Ok(())
     }
 
-    /// A master-weight parameter's gradient in f32: its accumulated sum, or its gradient
-    /// widened; `None` when it got none.
+    /// A master-weight parameter's gradient, flattened: its f32 sum over micro-batches, or the
+    /// model's own (bf16) gradient, which is read in f32 one chunk at a time; `None` when it got
+    /// none.
     fn master_grad(p: &Param) -> Result<Option<Tensor>> {
-        if let Some(acc) = &p.acc {
-            return Ok(Some(acc.shallow_clone()));
-        }
-        let g = p.tensor.grad();
+        let g = match &p.acc {
+            Some(acc) => acc.shallow_clone(),
+            None => p.tensor.grad(),
+        };
         Ok(if g.defined() {
-            Some(g.f_to_kind(Kind::Float)?)
+            Some(g.f_reshape([-1])?)
         } else {
             None
         })
@@ -282,17 +283,20 @@ impl AdamW {
         // SAFETY: `grads` keeps every gradient alive; each is a separate tensor, and nothing
         // else touches them during the call
         let mut sq = unsafe { fused_cpu::sum_of_squares(raw_views()) };
-        let sums = other
-            .iter()
-            .copied()
-            .chain(&master_grads)
-            .map(|g| {
-                g.f_to_kind(Kind::Double)?
-                    .f_square()?
-                    .f_sum(Kind::Double)?
-                    .f_to_device(tch::Device::Cpu)
-            })
-            .collect::<std::result::Result<Vec<_>, _>>()?;
+        let mut sums = Vec::new();
+        for g in other.iter().copied().chain(&master_grads) {
+            // in chunks, so the f64 copy of a large gradient (an embedding) stays small
+            let flat = g.f_reshape([-1])?;
+            for chunk in flat.f_split(CHUNK, 0)? {
+                sums.push(
+                    chunk
+                        .f_to_kind(Kind::Double)?
+                        .f_square()?
+                        .f_sum(Kind::Double)?
+                        .f_to_device(tch::Device::Cpu)?,
+                );
+            }
+        }
         if !sums.is_empty() {
             sq += Tensor::f_stack(&sums, 0)?
                 .f_sum(Kind::Double)?
@@ -407,21 +411,57 @@ impl AdamW {
         tensor_ops: (f64, f64, Hyper),
         fused: bool,
     ) -> Result<()> {
-        let Some(mut g) = Self::master_grad(p)? else {
+        let Some(grad) = Self::master_grad(p)? else {
             return Ok(());
         };
-        if grad_scale != 1.0 {
-            g = g.f_mul_scalar(grad_scale)?;
-        }
-        let g = g.f_contiguous()?;
         let Some(master) = p.master.as_ref().map(Tensor::shallow_clone) else {
             return Ok(());
         };
+        let flat = |t: &Tensor| t.f_reshape([-1]);
+        let (master, m, v, model) = (flat(&master)?, flat(&p.m)?, flat(&p.v)?, flat(&p.tensor)?);
+        let n = master.size()[0];
+        // chunk by chunk, so the f32 copy of a bf16 gradient never exceeds CHUNK values
+        let mut start = 0;
+        while start < n {
+            let len = CHUNK.min(n - start);
+            let part = |t: &Tensor| t.f_narrow(0, start, len);
+            let mut g = part(&grad)?.f_to_kind(Kind::Float)?;
+            if grad_scale != 1.0 {
+                g = g.f_mul_scalar(grad_scale)?;
+            }
+            let chunk = MasterChunk {
+                name: &p.name,
+                master: part(&master)?,
+                grad: g.f_contiguous()?,
+                m: part(&m)?,
+                v: part(&v)?,
+            };
+            chunk.update(coef, tensor_ops, fused)?;
+            part(&model)?.f_copy_(&chunk.master)?;
+            start += len;
+        }
+        Ok(())
+    }
+}
+
+/// One contiguous stretch of a master-weight parameter: views of its master and moments, and
+/// its f32 gradient.
+struct MasterChunk<'a> {
+    name: &'a str,
+    master: Tensor,
+    grad: Tensor,
+    m: Tensor,
+    v: Tensor,
+}
+
+impl MasterChunk<'_> {
+    /// AdamW on the chunk, in place: fused on contiguous f32 CPU memory, else libtorch ops.
+    fn update(&self, coef: AdamWCoefficients, tensor_ops: (f64, f64, Hyper), fused: bool) -> Result<()> {
         let raw = (
-            RawF32::of(&master),
-            RawF32::of(&g),
-            RawF32::of(&p.m),
-            RawF32::of(&p.v),
+            RawF32::of(&self.master),
+            RawF32::of(&self.grad),
+            RawF32::of(&self.m),
+            RawF32::of(&self.v),
         );
         match raw {
             (Some(param), Some(grad), Some(m), Some(v)) if fused => {
@@ -429,7 +469,7 @@ impl AdamW {
                 if grad.len() != n || m.len() != n || v.len() != n {
                     return Err(TrainError::Input(format!(
                         "parameter `{}` has {n} values but its gradient / moments have {} / {} / {}",
-                        p.name,
+                        self.name,
                         grad.len(),
                         m.len(),
                         v.len()
@@ -442,19 +482,25 @@ impl AdamW {
                     v,
                     coef,
                 };
-                // SAFETY: master, gradient and moments are live, distinct tensors held here
-                // until the call returns
+                // SAFETY: master, gradient and moments are live, distinct (non-overlapping)
+                // tensors held by `self` until the call returns
                 unsafe { fused_cpu::adamw(vec![item]) };
             }
             _ => {
                 let (c1, c2, hyper) = tensor_ops;
-                let new = adamw_tensor_ops(&master, &g, &mut p.m, &mut p.v, (c1, c2), hyper)?;
-                master.shallow_clone().f_copy_(&new)?;
+                let (mut m, mut v) = (self.m.shallow_clone(), self.v.shallow_clone());
+                let new = adamw_tensor_ops(&self.master, &self.grad, &mut m, &mut v, (c1, c2), hyper)?;
+                // the moments were replaced by new tensors: write them back into the views
+                self.m.shallow_clone().f_copy_(&m)?;
+                self.v.shallow_clone().f_copy_(&v)?;
+                self.master.shallow_clone().f_copy_(&new)?;
             }
         }
-        p.tensor.f_copy_(&master.f_to_kind(p.tensor.kind())?)?;
         Ok(())
     }
+}
+
+impl AdamW {
 
     /// The moments by name (`m.<param>`, `v.<param>`), for a checkpoint.
     pub fn state(&self) -> Vec<(String, Tensor)> {
@@ -486,6 +532,9 @@ impl AdamW {
         Ok(())
     }
 }
+
+/// Values per chunk where a large tensor is processed piecewise (16 Mi: 64 MiB of f32).
+const CHUNK: i64 = 1 << 24;
 
 /// AdamW's hyper-parameters for one parameter: (β₁, β₂, ε, lr, λ).
 type Hyper = (f64, f64, f64, f64, f64);
