@@ -6,7 +6,7 @@
 
 use anyhow::{bail, Context, Result};
 use models::bench::Timings;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use train::config::TrainConfig;
 
 #[derive(clap::Args)]
@@ -46,11 +46,28 @@ pub struct TrainBenchArgs {
     /// Print one JSON object as the last line.
     #[arg(long)]
     json: bool,
+    /// Precisions to time against each other (`f32,bf16-mixed`), each setting in a child
+    /// process with its peak memory; with `--activation-checkpointing` / `--vlm-preset` the
+    /// grid of all combinations.
+    #[arg(long, value_delimiter = ',')]
+    precision: Vec<String>,
+    /// Activation checkpointing settings of the grid (`none,layers`).
+    #[arg(long, value_delimiter = ',')]
+    activation_checkpointing: Vec<String>,
+    /// VLM presets of the grid (`demo,deep`; `models::presets`), in place of the config's VLM.
+    #[arg(long, value_delimiter = ',')]
+    vlm_preset: Vec<String>,
+    /// Camera resolution of the dataset recorded when `--dataset` is not given.
+    #[arg(long, default_value_t = 64)]
+    res: u32,
+    /// Internal: run one setting of the grid and report it as JSON.
+    #[arg(long, hide = true)]
+    child_setting: bool,
 }
 
 /// A per-step time (`step_ms`, `batch_ms`) of every step after the warm-up, from a run's
 /// metrics.
-fn per_step(records: &[serde_json::Value], field: &str, warmup: u64) -> Vec<f64> {
+pub(crate) fn per_step(records: &[serde_json::Value], field: &str, warmup: u64) -> Vec<f64> {
     records
         .iter()
         .filter(|r| r["step"].as_u64().is_some_and(|s| s >= warmup))
@@ -58,7 +75,22 @@ fn per_step(records: &[serde_json::Value], field: &str, warmup: u64) -> Vec<f64>
         .collect()
 }
 
+/// The overrides every timed run gets: its dataset, output directory, step counts, batch,
+/// logging of every step, one checkpoint at the end, a short aux-LM pretraining.
+fn run_sets(args: &TrainBenchArgs, dataset: &Path, out: &Path) -> Vec<String> {
+    vec![
+        format!("data.dataset={}", dataset.display()),
+        format!("output.dir={}", out.display()),
+        format!("optim.steps={}", args.warmup + args.steps),
+        format!("optim.batch_size={}", args.batch_size),
+        "output.log_every=1".into(),
+        format!("output.checkpoint_every={}", args.warmup + args.steps),
+        "model.aux_pretrain_steps=10".into(),
+    ]
+}
+
 pub fn run(args: &TrainBenchArgs) -> Result<()> {
+    let start_bytes = train::memory::rss().map_or(0, |(now, _)| now);
     if args.steps == 0 || args.rounds == 0 {
         bail!("--steps and --rounds must be positive");
     }
@@ -66,15 +98,31 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
     tch::set_num_threads(args.threads);
     let scratch = std::env::temp_dir().join(format!("dualcot-bench-train-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&scratch);
+    if args.child_setting {
+        let dataset = args.dataset.as_ref().context("a child setting runs on --dataset")?;
+        let mut sets = run_sets(args, dataset, &scratch.join("run"));
+        sets.extend(args.overrides.iter().cloned());
+        let cfg = TrainConfig::load(&args.config, &sets)?;
+        let report = crate::bench_train_settings::child(&cfg, device, args.warmup, start_bytes)?;
+        let _ = std::fs::remove_dir_all(&scratch);
+        println!("{}", serde_json::to_string(&report)?);
+        return Ok(());
+    }
     let dataset = match &args.dataset {
         Some(d) => d.clone(),
         None => {
             let d = scratch.join("demos");
-            crate::sim_record::run(&crate::sim_record::RecordArgs::new(&d, "goal", 1, 64))
+            crate::sim_record::run(&crate::sim_record::RecordArgs::new(&d, "goal", 1, args.res))
                 .context("recording the benchmark's dataset")?;
             d
         }
     };
+    if !(args.precision.is_empty()
+        && args.activation_checkpointing.is_empty()
+        && args.vlm_preset.is_empty())
+    {
+        return run_grid(args, &dataset, &scratch);
+    }
     let frames = data::dataset::LeRobotDataset::open(&dataset)?.len();
     let copies = if args.data_parallel.is_empty() {
         vec![
@@ -102,17 +150,12 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
                 copies[c],
                 if cached { "on" } else { "off" }
             ));
-            let mut sets = vec![
-                format!("data.dataset={}", dataset.display()),
-                format!("output.dir={}", out.display()),
-                format!("optim.steps={}", args.warmup + args.steps),
-                format!("optim.batch_size={}", args.batch_size),
-                "output.log_every=1".into(),
-                format!("output.checkpoint_every={}", args.warmup + args.steps),
-                "model.aux_pretrain_steps=10".into(),
-                format!("data.teacher_cache={cached}"),
-                format!("data.teacher_cache_dir={}", scratch.join("cache").display()),
-            ];
+            let mut sets = run_sets(args, &dataset, &out);
+            sets.push(format!("data.teacher_cache={cached}"));
+            sets.push(format!(
+                "data.teacher_cache_dir={}",
+                scratch.join("cache").display()
+            ));
             sets.extend(args.overrides.iter().cloned());
             sets.push(format!("optim.data_parallel={}", copies[c]));
             let cfg = TrainConfig::load(&args.config, &sets)?;
@@ -241,5 +284,65 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
         println!("{summary}");
     }
     let _ = std::fs::remove_dir_all(&scratch);
+    Ok(())
+}
+
+/// The precision × checkpointing × preset grid, one child process per setting.
+fn run_grid(args: &TrainBenchArgs, dataset: &Path, scratch: &Path) -> Result<()> {
+    use crate::bench_train_settings::{grid, report, run_child};
+    let settings = grid(
+        &args.vlm_preset,
+        &args.precision,
+        &args.activation_checkpointing,
+    );
+    let mut base = vec![
+        "--config".to_string(),
+        args.config.display().to_string(),
+        "--dataset".into(),
+        dataset.display().to_string(),
+        "--steps".into(),
+        args.steps.to_string(),
+        "--warmup".into(),
+        args.warmup.to_string(),
+        "--batch-size".into(),
+        args.batch_size.to_string(),
+        "--threads".into(),
+        args.threads.to_string(),
+        "--device".into(),
+        args.device.clone(),
+        "--set".into(),
+        format!("data.teacher_cache_dir={}", scratch.join("cache").display()),
+    ];
+    for s in &args.overrides {
+        base.push("--set".into());
+        base.push(s.clone());
+    }
+    let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
+    println!(
+        "training step by setting: {}, batch {}, {} timed steps after {} warm-up, dataset {}, \
+         {} libtorch threads, {cores} cores; each setting in its own process",
+        args.config.display(),
+        args.batch_size,
+        args.steps,
+        args.warmup,
+        dataset.display(),
+        args.threads
+    );
+    let mut rows = Vec::new();
+    for s in settings {
+        eprintln!(
+            "  {} / {} / {} ...",
+            s.preset.as_deref().unwrap_or("config"),
+            s.precision,
+            s.activation_checkpointing
+        );
+        let r = run_child(&base, &s)?;
+        rows.push((s, r));
+    }
+    let json = report(&rows, &args.config);
+    let _ = std::fs::remove_dir_all(scratch);
+    if args.json {
+        println!("{}", serde_json::json!({ "settings": json }));
+    }
     Ok(())
 }

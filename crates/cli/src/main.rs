@@ -10,6 +10,7 @@ mod bench_latency;
 mod bench_reference;
 mod bench_serve;
 mod bench_train;
+mod bench_train_settings;
 mod data_cmd;
 mod demo;
 mod doctor;

@@ -68,6 +68,14 @@ struct ShardIndex {
 }
 
 impl Weights {
+    /// Values over all tensors of the checkpoint (its parameter count).
+    pub fn numel_total(&self) -> u64 {
+        self.index
+            .values()
+            .map(|e| e.shape.iter().product::<i64>().max(0) as u64)
+            .sum()
+    }
+
     /// Opens `model.safetensors.index.json` (sharded) or `model.safetensors` in `dir`, or a
     /// single `.safetensors` file given directly.
     pub fn open(path: &Path) -> Result<Self> {

@@ -21,6 +21,8 @@ pub mod ema;
 pub mod error;
 pub mod fused_cpu;
 pub mod init;
+pub mod memory;
+pub mod memory_plan;
 pub mod metrics;
 pub mod micro_batch;
 pub mod optim;

@@ -19,9 +19,16 @@ pub fn reset_peak() -> bool {
     std::fs::write("/proc/self/clear_refs", "5").is_ok()
 }
 
-/// Bytes as GiB with two decimals, for tables.
+/// Bytes in GiB, MiB or KiB (whichever keeps the number at or above 1), for tables.
 pub fn gib(bytes: u64) -> String {
-    format!("{:.2} GiB", bytes as f64 / (1u64 << 30) as f64)
+    let b = bytes as f64;
+    if b >= (1u64 << 30) as f64 {
+        format!("{:.2} GiB", b / (1u64 << 30) as f64)
+    } else if b >= (1u64 << 20) as f64 {
+        format!("{:.1} MiB", b / (1u64 << 20) as f64)
+    } else {
+        format!("{:.1} KiB", b / 1024.0)
+    }
 }
 
 /// `80GiB`, `80 GB`, `512MiB`, `1.5TiB` or plain bytes: binary units for `*iB`, decimal for

@@ -8,12 +8,13 @@
 
 mod aux_lm;
 mod dataset;
-mod model;
+pub(crate) mod model;
 mod outputs;
 mod teacher;
 mod train_loop;
 
 pub use outputs::{METRICS_FILE, RUN_CONFIG_FILE};
+pub use train_loop::StepMemory;
 
 use crate::checkpoint::Checkpointer;
 use crate::config::{ActivationCheckpointing, TrainConfig};
@@ -38,6 +39,8 @@ pub struct RunSummary {
     pub wall_seconds: f64,
     /// The teacher-feature cache, when one was used.
     pub teacher_cache: Option<CacheStatus>,
+    /// Resident memory before the steps and its peak during them (CPU runs on Linux).
+    pub memory: Option<train_loop::StepMemory>,
 }
 
 pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> Result<RunSummary> {
@@ -131,5 +134,6 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         checkpoint: end.checkpoint,
         wall_seconds: start.elapsed().as_secs_f64(),
         teacher_cache: teacher.cache,
+        memory: end.memory,
     })
 }

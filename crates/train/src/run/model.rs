@@ -48,20 +48,15 @@ impl Vlm {
     }
 }
 
-/// The policy of `cfg` on `vlm` for a dataset `ds` (action and state widths), a teacher of
-/// features `teacher_dims` and an aux LM (its width), initialised from `optim.seed` with the
-/// VLM's weights loaded (unless a preset replaces them).
-pub fn build_policy(
+/// The policy configuration of `cfg` for a dataset's action and state widths
+/// (`dims`), a teacher of features `teacher_dims` and an aux LM of width `aux_dim` (1 without).
+pub fn policy_config(
     cfg: &TrainConfig,
-    ds: &LeRobotDataset,
-    vlm: &Vlm,
     cot: CotMode,
+    dims: (i64, Option<i64>),
     teacher_dims: (i64, i64),
-    aux: Option<&AuxDecoder>,
-    device: Device,
-) -> Result<DualCotPolicy> {
-    let input = |e: data::DataError| TrainError::input(e.to_string());
-    let aux_dim = aux.map_or(1, |a| a.width());
+    aux_dim: i64,
+) -> Result<PolicyConfig> {
     let mut pc = PolicyConfig::libero(cfg.model.dit_config()?, teacher_dims, aux_dim);
     pc.cot = cot;
     pc.visual_queries = cfg.model.visual_queries;
@@ -76,11 +71,36 @@ pub fn build_policy(
     pc.repeated_diffusion_steps = cfg.model.repeated_diffusion_steps;
     pc.freeze_vision_tower = cfg.model.freeze_vision_tower;
     cfg.model.apply_loss_weights(&mut pc);
-    pc.action_dim = ds.info.width(&ds.root, &cfg.data.action).map_err(input)? as i64;
-    pc.state_dim = match &cfg.data.state {
+    pc.action_dim = dims.0;
+    pc.state_dim = dims.1;
+    Ok(pc)
+}
+
+/// The dataset's widths of `cfg`'s action and state features.
+pub fn dataset_dims(cfg: &TrainConfig, ds: &LeRobotDataset) -> Result<(i64, Option<i64>)> {
+    let input = |e: data::DataError| TrainError::input(e.to_string());
+    let action = ds.info.width(&ds.root, &cfg.data.action).map_err(input)? as i64;
+    let state = match &cfg.data.state {
         Some(k) => Some(ds.info.width(&ds.root, k).map_err(input)? as i64),
         None => None,
     };
+    Ok((action, state))
+}
+
+/// The policy of `cfg` on `vlm` for a dataset `ds` (action and state widths), a teacher of
+/// features `teacher_dims` and an aux LM (its width), initialised from `optim.seed` with the
+/// VLM's weights loaded (unless a preset replaces them).
+pub fn build_policy(
+    cfg: &TrainConfig,
+    ds: &LeRobotDataset,
+    vlm: &Vlm,
+    cot: CotMode,
+    teacher_dims: (i64, i64),
+    aux: Option<&AuxDecoder>,
+    device: Device,
+) -> Result<DualCotPolicy> {
+    let aux_dim = aux.map_or(1, |a| a.width());
+    let pc = policy_config(cfg, cot, dataset_dims(cfg, ds)?, teacher_dims, aux_dim)?;
     tch::manual_seed(cfg.optim.seed as i64);
     let policy = DualCotPolicy::new(
         &vlm.config,
@@ -141,7 +161,7 @@ pub fn batch_builder(
     })
 }
 
-fn preprocessor_for(path: &Path, vlm: &Qwen3VlConfig) -> Result<Vec<u8>> {
+pub(crate) fn preprocessor_for(path: &Path, vlm: &Qwen3VlConfig) -> Result<Vec<u8>> {
     let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
     let mut json: serde_json::Value = serde_json::from_str(&text)
         .map_err(|e| TrainError::input(format!("{}: {e}", path.display())))?;

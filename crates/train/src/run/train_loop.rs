@@ -70,6 +70,15 @@ pub fn progress_bar(total: u64, step: u64) -> ProgressBar {
 pub struct LoopEnd {
     pub checkpoint: PathBuf,
     pub error: Option<TrainError>,
+    /// The process's resident memory when the steps began and its peak over the steps (read
+    /// after each step, before any checkpoint is written), where the platform reports them.
+    pub memory: Option<StepMemory>,
+}
+
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct StepMemory {
+    pub before_steps: u64,
+    pub peak: u64,
 }
 
 /// What the loop reads its batches with.
@@ -104,6 +113,13 @@ pub fn train_loop(
     // main-thread time turning samples into tensors (images, tokens, teacher features)
     let mut batch_seconds = 0.0;
     let per_epoch = batches.per_epoch as u64;
+    let mut memory = crate::memory::rss().map(|(now, _)| StepMemory {
+        before_steps: now,
+        peak: now,
+    });
+    if !crate::memory::reset_peak() {
+        memory = None;
+    }
     while trainer.steps < trainer.schedule.total_steps && error.is_none() {
         let micro = trainer.steps * o.grad_accumulation as u64 + pending_batches as u64;
         let (epoch, first) = (micro / per_epoch, (micro % per_epoch) as usize);
@@ -139,6 +155,9 @@ pub fn train_loop(
                 pending.clear();
                 pending_batches = 0;
                 let step = trainer.steps;
+                if let (Some(m), Some((_, peak))) = (memory.as_mut(), crate::memory::rss()) {
+                    m.peak = m.peak.max(peak);
+                }
                 // wall time since the previous step ended: loading, batching and the step itself
                 let step_seconds = last_step.elapsed().as_secs_f64().max(1e-9);
                 let samples_per_s = (o.batch_size * o.grad_accumulation) as f64 / step_seconds;
@@ -155,6 +174,9 @@ pub fn train_loop(
                     record["step_ms"] = serde_json::json!(step_seconds * 1e3);
                     record["batch_ms"] = serde_json::json!(batch_ms);
                     record["total_steps"] = serde_json::json!(trainer.schedule.total_steps);
+                    if let Some(m) = &memory {
+                        record["peak_rss_bytes"] = serde_json::json!(m.peak);
+                    }
                     if let Err(e) = metrics.log(&record) {
                         error = Some(e);
                         return Ok(Flow::Stop);
@@ -195,6 +217,7 @@ pub fn train_loop(
     Ok(LoopEnd {
         checkpoint: last_ckpt,
         error,
+        memory,
     })
 }
 
