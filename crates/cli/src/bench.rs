@@ -22,8 +22,11 @@ pub enum Which {
     Serve(crate::bench_serve::ServeBenchArgs),
     /// The Depth Anything 3 encoder forward, against the depth-anything-3 package.
     Da3(crate::bench_da3::Args),
-    /// Training throughput (ms/step, samples/s) with the teacher-feature cache off and on.
+    /// Training throughput (ms/step, samples/s) with the teacher-feature cache off and on, or
+    /// over precisions × activation checkpointing × presets with each setting's peak memory.
     Train(crate::bench_train::TrainBenchArgs),
+    /// The policy's training forward and gradients on a device against the CPU (f32, bf16).
+    DeviceParity(crate::bench_device::DeviceParityArgs),
 }
 
 #[derive(clap::Args)]
@@ -84,6 +87,7 @@ pub fn run(which: Which) -> Result<()> {
         Which::Serve(args) => crate::bench_serve::run(&args),
         Which::Da3(args) => crate::bench_da3::run(&args),
         Which::Train(args) => crate::bench_train::run(&args),
+        Which::DeviceParity(args) => crate::bench_device::run(&args),
     }
 }
 

@@ -6,6 +6,7 @@
 mod assets;
 mod bench;
 mod bench_da3;
+mod bench_device;
 mod bench_latency;
 mod bench_reference;
 mod bench_serve;

@@ -265,6 +265,29 @@ impl DropoutMasks {
         Ok(kept / total.max(1.0))
     }
 
+    /// The same masks on `device`.
+    pub fn to_device(&self, device: Device) -> Result<Self> {
+        let on = |t: &Tensor| t.f_to_device(device);
+        let blocks = self
+            .blocks
+            .iter()
+            .map(|b| {
+                Ok(BlockMasks {
+                    attn_out: on(&b.attn_out)?,
+                    attn_final: b.attn_final.as_ref().map(on).transpose()?,
+                    ff_hidden: on(&b.ff_hidden)?,
+                    ff_final: b.ff_final.as_ref().map(on).transpose()?,
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(Self {
+            p: self.p,
+            rows: self.rows,
+            len: self.len,
+            blocks,
+        })
+    }
+
     /// A set with no masks, carrying only the rate (what one block's recompute needs).
     fn rate_only(p: f64) -> Self {
         Self {

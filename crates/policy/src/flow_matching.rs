@@ -62,6 +62,15 @@ impl FlowDraws {
         let dropout = head.draw_dropout(batch * repeats, horizon)?;
         Ok(Self { noise, t, dropout })
     }
+
+    /// The same draws on `device` (a CPU/CUDA comparison feeds both the same numbers).
+    pub fn to_device(&self, device: Device) -> Result<Self> {
+        Ok(Self {
+            noise: self.noise.f_to_device(device)?,
+            t: self.t.f_to_device(device)?,
+            dropout: self.dropout.as_ref().map(|d| d.to_device(device)).transpose()?,
+        })
+    }
 }
 
 /// Flow-matching loss (scalar, f32) of `head` on action chunks `actions: [B, H, A]` with
