@@ -85,7 +85,11 @@ fn batch(fixtures: &Path) -> Result<(Vec<Observation>, Targets)> {
         action_mask: Tensor::f_ones([2, 4], (Kind::Int64, Device::Cpu))?,
         cot_ids: Tensor::f_from_slice(&[cot.clone(), cot].concat())?.f_view([2, t])?,
         cot_mask: Tensor::f_ones([2, t], (Kind::Int64, Device::Cpu))?,
-        teacher_features: Some(Tensor::f_arange(2 * 16 * 16, cpu)?.f_view([2, 16, 16])?.f_sin()?),
+        teacher_features: Some(
+            Tensor::f_arange(2 * 16 * 16, cpu)?
+                .f_view([2, 16, 16])?
+                .f_sin()?,
+        ),
     };
     Ok((obs, targets))
 }
@@ -100,20 +104,15 @@ fn loss_and_grads(
 ) -> Result<(f64, Vec<(String, Tensor)>)> {
     let l = p.loss_drawn(obs, targets, Some(aux), draws)?;
     l.total.f_backward()?;
-    let mut grads: Vec<(String, Tensor)> = p
-        .vs
-        .variables()
-        .into_iter()
-        .filter_map(|(n, t)| {
-            let g = t.grad();
-            g.defined().then(|| {
-                (
-                    n,
-                    g.to_device(Device::Cpu).to_kind(Kind::Float),
-                )
+    let mut grads: Vec<(String, Tensor)> =
+        p.vs.variables()
+            .into_iter()
+            .filter_map(|(n, t)| {
+                let g = t.grad();
+                g.defined()
+                    .then(|| (n, g.to_device(Device::Cpu).to_kind(Kind::Float)))
             })
-        })
-        .collect();
+            .collect();
     grads.sort_by(|a, b| a.0.cmp(&b.0));
     Ok((l.total.f_double_value(&[])?, grads))
 }
@@ -122,7 +121,9 @@ fn compare(fixtures: &Path, device: Device, kind: Kind) -> Result<Parity> {
     let (obs, targets) = batch(fixtures)?;
     let (cpu, cpu_aux) = policy(fixtures, Device::Cpu, kind)?;
     let (mut dev, dev_aux) = policy(fixtures, device, kind)?;
-    dev.vs.copy(&cpu.vs).context("copying the weights to the device")?;
+    dev.vs
+        .copy(&cpu.vs)
+        .context("copying the weights to the device")?;
     tch::manual_seed(1);
     let draws = cpu.flow_draws(&targets)?;
     let (loss_cpu, g_cpu) = loss_and_grads(&cpu, &cpu_aux, &obs, &targets, &draws)?;

@@ -99,7 +99,10 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
     let scratch = std::env::temp_dir().join(format!("dualcot-bench-train-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&scratch);
     if args.child_setting {
-        let dataset = args.dataset.as_ref().context("a child setting runs on --dataset")?;
+        let dataset = args
+            .dataset
+            .as_ref()
+            .context("a child setting runs on --dataset")?;
         let mut sets = run_sets(args, dataset, &scratch.join("run"));
         sets.extend(args.overrides.iter().cloned());
         let cfg = TrainConfig::load(&args.config, &sets)?;

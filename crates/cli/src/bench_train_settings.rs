@@ -81,7 +81,8 @@ pub struct ChildReport {
 pub fn run_child(base_args: &[String], setting: &Setting) -> Result<ChildReport> {
     let exe = std::env::current_exe().context("locating the dualcot binary")?;
     let mut cmd = Command::new(exe);
-    cmd.args(["bench", "train", "--child-setting"]).args(base_args);
+    cmd.args(["bench", "train", "--child-setting"])
+        .args(base_args);
     // glibc serves large blocks from its heap once it has freed one (its mmap threshold rises),
     // and a fragmented heap keeps freed pages resident: with a fixed threshold every tensor of
     // 64 KiB or more is its own mapping, returned when freed, so the peak resident set is the
@@ -122,8 +123,7 @@ pub fn child(
     let memory = summary
         .memory
         .context("this platform does not report the process's memory (/proc/self/status)")?;
-    let records =
-        train::metrics::MetricsLog::read(&cfg.output.dir.join(train::run::METRICS_FILE))?;
+    let records = train::metrics::MetricsLog::read(&cfg.output.dir.join(train::run::METRICS_FILE))?;
     let steps = crate::bench_train::per_step(&records, "step_ms", warmup);
     let t = models::bench::Timings::from_samples(steps);
     Ok(ChildReport {
@@ -146,7 +146,10 @@ pub fn report(rows: &[(Setting, ChildReport)], config: &Path) -> Vec<serde_json:
     println!("|---|---|---|---|---|---|---|---|---|");
     let mut json = Vec::new();
     for (s, r) in rows {
-        let preset = s.preset.clone().unwrap_or_else(|| config.display().to_string());
+        let preset = s
+            .preset
+            .clone()
+            .unwrap_or_else(|| config.display().to_string());
         let added = r.peak_bytes.saturating_sub(r.before_steps_bytes);
         println!(
             "| {preset} | {} | {} | {:.1} | {:.2} | {} | {} | {} | {:.2} |",
@@ -173,7 +176,10 @@ pub fn report(rows: &[(Setting, ChildReport)], config: &Path) -> Vec<serde_json:
         }));
     }
     // checkpointing's effect per preset and precision: the steps' added memory and time
-    for (a, ra) in rows.iter().filter(|(s, _)| s.activation_checkpointing == "none") {
+    for (a, ra) in rows
+        .iter()
+        .filter(|(s, _)| s.activation_checkpointing == "none")
+    {
         let twin = rows.iter().find(|(b, _)| {
             b.activation_checkpointing == "layers"
                 && b.preset == a.preset

@@ -55,7 +55,11 @@ fn plan(args: &TrainArgs, cfg: &train::config::TrainConfig) -> Result<()> {
         "memory plan of {} ({}, activation checkpointing {}, micro-batch {})",
         args.config.display(),
         cfg.optim.precision.name(),
-        if input.checkpointing { "layers" } else { "none" },
+        if input.checkpointing {
+            "layers"
+        } else {
+            "none"
+        },
         input.micro_batch
     );
     print!("{}", train::memory_plan::render(&plan, &input.notes));

@@ -11,7 +11,13 @@ fn gpu_check_runs_end_to_end_on_the_cpu() {
     let _ = std::fs::remove_dir_all(&out);
     let status = Command::new("bash")
         .arg(root.join("scripts/gpu-check.sh"))
-        .args(["--device", "cpu", "--quick", "--bin", env!("CARGO_BIN_EXE_dualcot")])
+        .args([
+            "--device",
+            "cpu",
+            "--quick",
+            "--bin",
+            env!("CARGO_BIN_EXE_dualcot"),
+        ])
         .arg("--out")
         .arg(&out)
         .status()
@@ -32,8 +38,15 @@ fn gpu_check_runs_end_to_end_on_the_cpu() {
     assert_eq!(train["activation_checkpointing"], "layers");
     assert!(train["ms_per_step"].as_f64().unwrap() > 0.0);
     assert!(report["plan"]["total_bytes"].as_u64().unwrap() > 0);
-    assert!(report["latency"]["variants"]["parallel_cot"].is_object(), "{}", report["latency"]);
+    assert!(
+        report["latency"]["variants"]["parallel_cot"].is_object(),
+        "{}",
+        report["latency"]
+    );
     assert!(!report["serve"]["rows"].as_array().unwrap().is_empty());
     let md = std::fs::read_to_string(out.join("gpu-check.md")).unwrap();
-    assert!(md.contains("## Training step") && md.contains("| bf16 |"), "{md}");
+    assert!(
+        md.contains("## Training step") && md.contains("| bf16 |"),
+        "{md}"
+    );
 }

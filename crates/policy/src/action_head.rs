@@ -691,9 +691,7 @@ impl ActionHead {
                 n_cross - 1
             });
             let bp = &model / "transformer_blocks" / i.to_string();
-            blocks.push(recompute::Shared(
-                Block::new(bp, cfg, vlm_dim, cross)?.into(),
-            ));
+            blocks.push(recompute::Shared::new(Block::new(bp, cfg, vlm_dim, cross)?));
         }
         let enc = &p / "action_encoder";
         let state_encoder = match state_dim {

@@ -68,7 +68,11 @@ impl FlowDraws {
         Ok(Self {
             noise: self.noise.f_to_device(device)?,
             t: self.t.f_to_device(device)?,
-            dropout: self.dropout.as_ref().map(|d| d.to_device(device)).transpose()?,
+            dropout: self
+                .dropout
+                .as_ref()
+                .map(|d| d.to_device(device))
+                .transpose()?,
         })
     }
 }

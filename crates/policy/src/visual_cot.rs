@@ -94,10 +94,9 @@ impl VisualCotHead {
             )));
         }
         // in f32 whatever the model computes in: a bf16 mean of squares loses the small terms
-        Ok(predicted.f_to_kind(Kind::Float)?.f_mse_loss(
-            &teacher_features.f_to_kind(Kind::Float)?,
-            Reduction::Mean,
-        )?)
+        Ok(predicted
+            .f_to_kind(Kind::Float)?
+            .f_mse_loss(&teacher_features.f_to_kind(Kind::Float)?, Reduction::Mean)?)
     }
 }
 

@@ -175,6 +175,14 @@ pub struct Shared<T>(pub std::sync::Arc<T>);
 unsafe impl<T: Send> Send for Shared<T> {}
 unsafe impl<T: Send> Sync for Shared<T> {}
 
+impl<T: Send> Shared<T> {
+    /// `value` behind an `Arc`, to be shared with the segments that read it.
+    #[allow(clippy::arc_with_non_send_sync)] // `Shared` itself is Send + Sync, see above
+    pub fn new(value: T) -> Self {
+        Self(std::sync::Arc::new(value))
+    }
+}
+
 impl<T> Clone for Shared<T> {
     fn clone(&self) -> Self {
         Self(self.0.clone())

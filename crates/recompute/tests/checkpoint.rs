@@ -2,7 +2,6 @@
 //! turns a failing segment into an error.
 
 use recompute::{checkpoint, Shared};
-use std::sync::Arc;
 use tch::{Device, Kind, Tensor};
 
 struct Block {
@@ -28,7 +27,7 @@ impl Block {
 
 fn blocks(n: usize) -> Vec<Shared<Block>> {
     tch::manual_seed(7);
-    (0..n).map(|_| Shared(Arc::new(Block::new()))).collect()
+    (0..n).map(|_| Shared::new(Block::new())).collect()
 }
 
 /// The loss of three blocks in a chain, each checkpointed or not, and the gradients of the

@@ -8,7 +8,12 @@ pub fn rss() -> Option<(u64, u64)> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
     let field = |name: &str| -> Option<u64> {
         let line = status.lines().find(|l| l.starts_with(name))?;
-        let kib: u64 = line[name.len()..].trim().trim_end_matches("kB").trim().parse().ok()?;
+        let kib: u64 = line[name.len()..]
+            .trim()
+            .trim_end_matches("kB")
+            .trim()
+            .parse()
+            .ok()?;
         Some(kib * 1024)
     };
     Some((field("VmRSS:")?, field("VmHWM:")?))
@@ -52,7 +57,11 @@ pub fn parse_bytes(text: &str) -> Result<u64, String> {
         "mb" => 1e6,
         "gb" => 1e9,
         "tb" => 1e12,
-        other => return Err(format!("unknown size unit `{other}` in `{text}` (GiB, GB, MiB, ...)")),
+        other => {
+            return Err(format!(
+                "unknown size unit `{other}` in `{text}` (GiB, GB, MiB, ...)"
+            ))
+        }
     };
     Ok((value * scale) as u64)
 }

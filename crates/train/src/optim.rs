@@ -221,7 +221,7 @@ impl AdamW {
         for p in &mut self.params {
             if let Some(master) = &mut p.master {
                 let t = saved_like(saved, &p.name, master, "the f32 weights")?;
-                let _ = master.f_copy_(&t)?;
+                master.f_copy_(&t)?;
             }
         }
         Ok(())
@@ -456,7 +456,12 @@ struct MasterChunk<'a> {
 
 impl MasterChunk<'_> {
     /// AdamW on the chunk, in place: fused on contiguous f32 CPU memory, else libtorch ops.
-    fn update(&self, coef: AdamWCoefficients, tensor_ops: (f64, f64, Hyper), fused: bool) -> Result<()> {
+    fn update(
+        &self,
+        coef: AdamWCoefficients,
+        tensor_ops: (f64, f64, Hyper),
+        fused: bool,
+    ) -> Result<()> {
         let raw = (
             RawF32::of(&self.master),
             RawF32::of(&self.grad),
@@ -489,7 +494,8 @@ impl MasterChunk<'_> {
             _ => {
                 let (c1, c2, hyper) = tensor_ops;
                 let (mut m, mut v) = (self.m.shallow_clone(), self.v.shallow_clone());
-                let new = adamw_tensor_ops(&self.master, &self.grad, &mut m, &mut v, (c1, c2), hyper)?;
+                let new =
+                    adamw_tensor_ops(&self.master, &self.grad, &mut m, &mut v, (c1, c2), hyper)?;
                 // the moments were replaced by new tensors: write them back into the views
                 self.m.shallow_clone().f_copy_(&m)?;
                 self.v.shallow_clone().f_copy_(&v)?;
@@ -501,7 +507,6 @@ impl MasterChunk<'_> {
 }
 
 impl AdamW {
-
     /// The moments by name (`m.<param>`, `v.<param>`), for a checkpoint.
     pub fn state(&self) -> Vec<(String, Tensor)> {
         self.params

@@ -743,11 +743,19 @@ fn bf16_mixed_trains_f32_masters_and_resumes_exactly() {
     // the model computes in bf16 (the VLM's hidden states, the DiT's velocity)
     let enc = a.policy.encode(&a.obs).unwrap();
     assert_eq!(enc.h_vlm.kind(), Kind::BFloat16);
-    let ctx = a.policy.action_head().context(&enc.h_vlm, Some(&enc.mask)).unwrap();
+    let ctx = a
+        .policy
+        .action_head()
+        .context(&enc.h_vlm, Some(&enc.mask))
+        .unwrap();
     let t = Tensor::full([2], 0.5, (Kind::Float, Device::Cpu));
     let noisy = Tensor::zeros([2, 4, 7], (Kind::Float, Device::Cpu));
     let states = Tensor::zeros([2, 8], (Kind::Float, Device::Cpu));
-    let v = a.policy.action_head().velocity(&ctx, &noisy, &t, Some(&states)).unwrap();
+    let v = a
+        .policy
+        .action_head()
+        .velocity(&ctx, &noisy, &t, Some(&states))
+        .unwrap();
     assert_eq!(v.kind(), Kind::BFloat16);
     // the model computes in bf16; the optimizer moved f32 masters, of which it is the rounding
     let (mut finer, mut checked) = (0, 0);
@@ -759,7 +767,10 @@ fn bf16_mixed_trains_f32_masters_and_resumes_exactly() {
         let master = opt_a.master_of(&name).unwrap();
         assert_eq!(master.kind(), Kind::Float, "{name}");
         let rounded = master.to_kind(Kind::BFloat16);
-        assert!(rounded.equal(&t), "{name}: the weights are not the master rounded");
+        assert!(
+            rounded.equal(&t),
+            "{name}: the weights are not the master rounded"
+        );
         if !rounded.to_kind(Kind::Float).equal(master) {
             finer += 1;
         }
@@ -787,7 +798,10 @@ fn bf16_mixed_trains_f32_masters_and_resumes_exactly() {
     for (name, _) in opt_b.trained_weights() {
         let t = &saved[&name];
         assert_eq!(t.kind(), Kind::Float, "{name} saved as {:?}", t.kind());
-        assert!(t.equal(opt_b.master_of(&name).unwrap()), "{name}: not the master");
+        assert!(
+            t.equal(opt_b.master_of(&name).unwrap()),
+            "{name}: not the master"
+        );
     }
     drop(b);
     let mut c = setup(99);
@@ -795,7 +809,11 @@ fn bf16_mixed_trains_f32_masters_and_resumes_exactly() {
     to_bf16_mixed(&mut c, &mut opt_c);
     let state = restore(&dir, &c.policy.vs, &mut opt_c, None).unwrap();
     let rest = run(&c, &mut opt_c, state.step..6);
-    assert_eq!(rest, full[3..], "the resumed bf16-mixed run repeats the losses");
+    assert_eq!(
+        rest,
+        full[3..],
+        "the resumed bf16-mixed run repeats the losses"
+    );
 }
 
 #[test]
@@ -803,11 +821,14 @@ fn bf16_gradients_of_micro_batches_are_summed_in_f32() {
     // 1 + 2⁻⁹ is 1 in bf16 (8 significant bits): summed in bf16 the second micro-batch's
     // gradient would vanish
     let w = Tensor::zeros([4], (Kind::Float, Device::Cpu)).set_requires_grad(true);
-    let mut opt = AdamW::new(vec![("w".into(), w.shallow_clone(), 0)], adamw_config(&[(0.1, 0.0)]))
-        .unwrap();
+    let mut opt = AdamW::new(
+        vec![("w".into(), w.shallow_clone(), 0)],
+        adamw_config(&[(0.1, 0.0)]),
+    )
+    .unwrap();
     opt.keep_f32_masters().unwrap();
     let w16 = w.detach().to_kind(Kind::BFloat16).set_requires_grad(true);
-    let _ = w.shallow_clone().set_data(&w16);
+    w.shallow_clone().set_data(&w16);
     assert_eq!(w.kind(), Kind::BFloat16);
     for g in [1.0, 1.0 / 512.0] {
         (&w * g).sum(Kind::Float).backward();

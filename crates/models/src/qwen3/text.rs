@@ -267,11 +267,7 @@ impl TextModel {
             ModelError::input(format!("unsupported hidden_act `{}`", cfg.hidden_act))
         })?;
         let layers = (0..cfg.num_hidden_layers)
-            .map(|i| {
-                Ok(Shared(
-                    DecoderLayer::new(&p / "layers" / i, cfg, act)?.into(),
-                ))
-            })
+            .map(|i| Ok(Shared::new(DecoderLayer::new(&p / "layers" / i, cfg, act)?)))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             embed_tokens: Embedding::new(&p / "embed_tokens", cfg.vocab_size, cfg.hidden_size)?,

@@ -227,11 +227,7 @@ impl VisionModel {
                 cfg.hidden_size,
             )?,
             blocks: (0..cfg.depth)
-                .map(|i| {
-                    Ok(Shared(
-                        VisionBlock::new(&p / "blocks" / i, cfg, act)?.into(),
-                    ))
-                })
+                .map(|i| Ok(Shared::new(VisionBlock::new(&p / "blocks" / i, cfg, act)?)))
                 .collect::<Result<_>>()?,
             merger: PatchMerger::new(&p / "merger", cfg, false)?,
             deepstack_merger_list: (0..cfg.deepstack_visual_indexes.len())

@@ -55,7 +55,14 @@ pub fn dit_block(b: i64, w: i64) -> i64 {
 
 /// A stack of `layers` identical layers of `per_token` saved bytes on `tokens` tokens of width
 /// `width`: all of it, or with checkpointing each layer's input plus one layer recomputed.
-pub fn stack(layers: i64, per_token: i64, tokens: i64, width: i64, b: i64, checkpointed: bool) -> i64 {
+pub fn stack(
+    layers: i64,
+    per_token: i64,
+    tokens: i64,
+    width: i64,
+    b: i64,
+    checkpointed: bool,
+) -> i64 {
     if layers == 0 {
         return 0;
     }

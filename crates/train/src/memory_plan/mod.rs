@@ -82,9 +82,17 @@ pub fn plan(p: &PlanInput) -> MemoryPlan {
     let (embed, layers) = params::text(t, p.vlm.tied_embeddings());
     let (cot, head) = params::policy_parts(&p.vlm, &p.policy).unwrap_or((0, 0));
     let mut modules = vec![
-        row("vision tower", params::vision(v), !p.policy.freeze_vision_tower),
+        row(
+            "vision tower",
+            params::vision(v),
+            !p.policy.freeze_vision_tower,
+        ),
         row("text embeddings + norm + LM head", embed, true),
-        row(&format!("text decoder ({} layers)", t.num_hidden_layers), layers, true),
+        row(
+            &format!("text decoder ({} layers)", t.num_hidden_layers),
+            layers,
+            true,
+        ),
         row("CoT queries + projectors", cot, true),
         row("DiT action head", head, true),
     ];
@@ -109,7 +117,11 @@ pub fn plan(p: &PlanInput) -> MemoryPlan {
     put("gradients", b * trained);
     put(
         "gradient_sums",
-        if mixed && p.grad_accumulation > 1 { 4 * trained } else { 0 },
+        if mixed && p.grad_accumulation > 1 {
+            4 * trained
+        } else {
+            0
+        },
     );
     put("optimizer_moments", 8 * trained);
     // mixed: one chunk of f32 gradient and its f64 square sum at a time; f32: the fused update
@@ -146,10 +158,7 @@ fn row(name: &str, params: i64, trained: bool) -> ModuleRow {
 }
 
 /// Activation bytes of one sample by module, and one layer's by stack.
-fn activations_per_sample(
-    p: &PlanInput,
-    b: i64,
-) -> (BTreeMap<String, u64>, BTreeMap<String, u64>) {
+fn activations_per_sample(p: &PlanInput, b: i64) -> (BTreeMap<String, u64>, BTreeMap<String, u64>) {
     use activations::*;
     let ck = p.checkpointing;
     let v = &p.vlm.vision_config;
@@ -167,7 +176,10 @@ fn activations_per_sample(
     layer.insert("vision block".into(), (tok.vision * vb) as u64);
     out.insert("vision tower".into(), vision as u64);
 
-    let (q, k) = (t.num_attention_heads * t.head_dim(), t.kv_heads() * t.head_dim());
+    let (q, k) = (
+        t.num_attention_heads * t.head_dim(),
+        t.kv_heads() * t.head_dim(),
+    );
     let db = decoder_layer(b, t.hidden_size, q, k, t.intermediate_size);
     let text = tok.text * t.hidden_size * (b + 8)
         + stack(t.num_hidden_layers, db, tok.text, t.hidden_size, b, ck);
@@ -189,7 +201,10 @@ fn activations_per_sample(
     out.insert("DiT action head".into(), head as u64);
 
     if let Some(a) = &p.aux {
-        let (q, k) = (a.num_attention_heads * a.head_dim(), a.kv_heads() * a.head_dim());
+        let (q, k) = (
+            a.num_attention_heads * a.head_dim(),
+            a.kv_heads() * a.head_dim(),
+        );
         let ab = decoder_layer(b, a.hidden_size, q, k, a.intermediate_size);
         let aux = tok.aux * a.hidden_size * (b + 8)
             + stack(a.num_hidden_layers, ab, tok.aux, a.hidden_size, b, ck)
@@ -228,7 +243,11 @@ pub fn render(plan: &MemoryPlan, notes: &[String]) -> String {
     for (k, v) in &plan.by_part {
         s.push_str(&format!("  {k:<40} {:>12}\n", gib(*v)));
     }
-    s.push_str(&format!("  {:<40} {:>12}\n", "total", gib(plan.total_bytes)));
+    s.push_str(&format!(
+        "  {:<40} {:>12}\n",
+        "total",
+        gib(plan.total_bytes)
+    ));
     if let (Some(m), Some(max)) = (plan.memory, plan.max_batch) {
         s.push_str(&format!(
             "\n{} fit{} {}: the largest micro-batch that fits is {max}\n",
@@ -244,7 +263,7 @@ fn group_digits(n: i64) -> String {
     let s = n.to_string();
     let mut out = String::new();
     for (i, c) in s.chars().enumerate() {
-        if i > 0 && (s.len() - i) % 3 == 0 {
+        if i > 0 && (s.len() - i).is_multiple_of(3) {
             out.push(',');
         }
         out.push(c);

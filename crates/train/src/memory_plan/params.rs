@@ -21,8 +21,9 @@ pub fn vision(c: &VisionConfig) -> i64 {
     let positions = c.num_position_embeddings * h;
     let block = 2 * h + 2 * h + (h * 3 * h + 3 * h) + (h * h + h) + (h * i + i) + (i * h + h);
     let merged = h * c.spatial_merge_size * c.spatial_merge_size;
-    let merger = |norm: i64| 2 * norm + merged * merged + merged + merged * c.out_hidden_size
-        + c.out_hidden_size;
+    let merger = |norm: i64| {
+        2 * norm + merged * merged + merged + merged * c.out_hidden_size + c.out_hidden_size
+    };
     patch
         + positions
         + c.depth * block
@@ -70,7 +71,11 @@ pub fn policy_parts(vlm: &Qwen3VlConfig, pc: &PolicyConfig) -> Result<(i64, i64)
         LinguisticCotHead::new(&root / "linguistic", d, pc.aux_dim)?;
     }
     let (m, n) = pc.query_counts();
-    let cot_params: i64 = vs.variables().values().map(|t| t.numel() as i64).sum::<i64>()
+    let cot_params: i64 = vs
+        .variables()
+        .values()
+        .map(|t| t.numel() as i64)
+        .sum::<i64>()
         + (m + n) as i64 * d;
     ActionHead::new(&root / "head", &pc.dit, d, pc.action_dim, pc.state_dim)?;
     let all: i64 = vs.variables().values().map(|t| t.numel() as i64).sum();

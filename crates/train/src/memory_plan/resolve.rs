@@ -28,11 +28,7 @@ const ASSUMED_INSTRUCTION_TOKENS: i64 = 24;
 /// LIBERO's action and state widths, assumed without a dataset.
 const ASSUMED_DIMS: (i64, Option<i64>) = (7, Some(8));
 
-pub fn resolve(
-    cfg: &TrainConfig,
-    frames: FrameSource,
-    memory: Option<u64>,
-) -> Result<PlanInput> {
+pub fn resolve(cfg: &TrainConfig, frames: FrameSource, memory: Option<u64>) -> Result<PlanInput> {
     let mut notes = Vec::new();
     let vlm = match &cfg.model.vlm_preset {
         Some(p) => models::presets::qwen3_vl(p)?,
@@ -51,12 +47,16 @@ pub fn resolve(
     let (dims, instruction, frame_sizes) = match &ds {
         Some(ds) => {
             let dims = crate::run::model::dataset_dims(cfg, ds)?;
-            let tok = models::prompt::Tokenizer::from_file(&cfg.model.vlm.join("tokenizer.json"))
-                .ok();
+            let tok =
+                models::prompt::Tokenizer::from_file(&cfg.model.vlm.join("tokenizer.json")).ok();
             let longest = ds
                 .tasks
                 .values()
-                .map(|t| tok.as_ref().and_then(|k| k.encode(t).ok()).map_or(t.len() as i64 / 4, |ids| ids.len() as i64))
+                .map(|t| {
+                    tok.as_ref()
+                        .and_then(|k| k.encode(t).ok())
+                        .map_or(t.len() as i64 / 4, |ids| ids.len() as i64)
+                })
                 .max()
                 .unwrap_or(ASSUMED_INSTRUCTION_TOKENS);
             let mut sizes = Vec::new();
@@ -67,7 +67,12 @@ pub fn resolve(
                     .map_err(|e| TrainError::input(e.to_string()))?;
                 match f.shape[..] {
                     [h, w, ..] => sizes.push((h as usize, w as usize)),
-                    _ => return Err(TrainError::input(format!("camera `{cam}` has shape {:?}", f.shape))),
+                    _ => {
+                        return Err(TrainError::input(format!(
+                            "camera `{cam}` has shape {:?}",
+                            f.shape
+                        )))
+                    }
                 }
             }
             (dims, longest, sizes)
@@ -185,7 +190,8 @@ fn teacher(
             let (h, w) = frames.first().copied().unwrap_or((224, 224));
             // upper-bound resize: the long side to `res`, both to whole patches
             let long = h.max(w) as f64;
-            let side = |x: usize| ((x as f64 * res as f64 / long) / c.patch_size as f64).round() as i64;
+            let side =
+                |x: usize| ((x as f64 * res as f64 / long) / c.patch_size as f64).round() as i64;
             let patches = side(h) * side(w);
             let weights = checkpoint.join("model.safetensors");
             let params = match models::checkpoint::Weights::open(checkpoint) {

@@ -15,7 +15,10 @@ use tch::Device;
 fn cache_key_teacher(cfg: &TrainConfig) -> serde_json::Value {
     let mut key = serde_json::to_value(&cfg.model.teacher).unwrap_or_default();
     let da3 = matches!(cfg.model.teacher, Some(TeacherSection::Da3 { .. }));
-    if let (true, Some(obj)) = (da3 && cfg.optim.precision != Precision::F32, key.as_object_mut()) {
+    if let (true, Some(obj)) = (
+        da3 && cfg.optim.precision != Precision::F32,
+        key.as_object_mut(),
+    ) {
         obj.insert("compute_dtype".into(), cfg.optim.precision.name().into());
     }
     key

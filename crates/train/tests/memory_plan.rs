@@ -1,0 +1,90 @@
+//! The memory plan's arithmetic on the paper's recipes (configs/paper_*.toml, planned from the
+//! presets of the real model shapes, no weights needed): parameter counts of Qwen3-VL-4B, bytes
+//! per parameter by precision, and how batch and checkpointing move the activations.
+
+use std::path::{Path, PathBuf};
+use train::config::TrainConfig;
+use train::memory_plan::{plan, resolve, FrameSource, MemoryPlan};
+
+fn da3_large_config() -> PathBuf {
+    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("da3-large-config");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("config.json"), r#"{"model_name": "da3-large"}"#).unwrap();
+    dir
+}
+
+fn paper_plan(name: &str, sets: &[&str]) -> MemoryPlan {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../configs/{name}.toml"));
+    let mut all = vec![
+        "model.vlm_preset=qwen3vl-4b".to_string(),
+        "model.aux_lm=pretrain:qwen3-0.6b".into(),
+        format!("model.teacher.checkpoint={}", da3_large_config().display()),
+    ];
+    all.extend(sets.iter().map(|s| s.to_string()));
+    let cfg = TrainConfig::load(&path, &all).unwrap();
+    let frames = FrameSource {
+        assumed: (224, 224),
+    };
+    plan(&resolve(&cfg, frames, Some(80 << 30)).unwrap())
+}
+
+fn trained(p: &MemoryPlan) -> u64 {
+    p.modules
+        .iter()
+        .filter(|m| m.trained)
+        .map(|m| m.params as u64)
+        .sum()
+}
+
+#[test]
+fn the_4b_policy_has_the_papers_parameter_count_and_bytes_per_parameter() {
+    let p = paper_plan("paper_libero", &[]);
+    let vlm: i64 = p.modules.iter().take(3).map(|m| m.params).sum();
+    // Qwen3-VL-4B-Instruct: 4.44 B parameters
+    assert!((4.40e9..4.48e9).contains(&(vlm as f64)), "VLM {vlm}");
+    let n = trained(&p);
+    assert_eq!(p.by_part["master_weights"], 4 * n);
+    assert_eq!(p.by_part["optimizer_moments"], 8 * n);
+    assert_eq!(p.by_part["gradients"], 2 * n);
+    assert_eq!(
+        p.by_part["gradient_sums"],
+        4 * n,
+        "8 micro-batches: f32 sums"
+    );
+    let f32 = paper_plan("paper_libero", &["optim.precision=f32"]);
+    assert_eq!(f32.by_part["master_weights"], 0);
+    assert_eq!(f32.by_part["gradients"], 4 * n);
+    assert_eq!(f32.by_part["weights"], 2 * p.by_part["weights"]);
+    // f32 AdamW alone: 16 B per trained parameter, over 70 GB before any activation
+    let adam = f32.by_part["weights"] + f32.by_part["gradients"] + f32.by_part["optimizer_moments"];
+    assert!(adam > 70_000_000_000, "{adam}");
+}
+
+#[test]
+fn accumulation_sums_do_not_fit_an_h100_and_batch_and_checkpointing_move_activations() {
+    let p = paper_plan("paper_libero", &[]);
+    assert!(
+        p.total_bytes > 80 << 30 && p.max_batch == Some(0),
+        "{}",
+        p.total_bytes
+    );
+    let one = paper_plan("paper_libero", &["optim.grad_accumulation=1"]);
+    assert!(one.total_bytes < 80 << 30 && one.max_batch.unwrap() >= 6);
+    let act = |p: &MemoryPlan| p.by_part["activations"];
+    let double = paper_plan("paper_libero", &["optim.batch_size=12"]);
+    assert_eq!(act(&double), 2 * act(&p));
+    let plain = paper_plan("paper_libero", &["model.activation_checkpointing=none"]);
+    assert!(act(&plain) > 3 * act(&p), "{} vs {}", act(&plain), act(&p));
+}
+
+#[test]
+fn gr1_plans_one_camera_and_the_longer_window() {
+    let libero = paper_plan("paper_libero", &[]);
+    let gr1 = paper_plan("paper_gr1", &[]);
+    let per = |p: &MemoryPlan, k: &str| p.activations_per_sample[k];
+    assert!(
+        per(&gr1, "vision tower") * 2 == per(&libero, "vision tower"),
+        "one camera, not two"
+    );
+    assert!(per(&gr1, "DiT action head") != per(&libero, "DiT action head"));
+}
