@@ -65,6 +65,10 @@ pub fn grid(presets: &[String], precisions: &[String], checkpointing: &[String])
 #[derive(Debug, Clone, serde::Deserialize, serde::Serialize)]
 pub struct ChildReport {
     pub ms_per_step: f64,
+    /// Medians of the step's forward, backward and optimizer (clip + update) milliseconds.
+    pub forward_ms: f64,
+    pub backward_ms: f64,
+    pub optimizer_ms: f64,
     pub samples_per_s: f64,
     /// Peak resident memory of the child over its steps.
     pub peak_bytes: u64,
@@ -126,8 +130,15 @@ pub fn child(
     let records = train::metrics::MetricsLog::read(&cfg.output.dir.join(train::run::METRICS_FILE))?;
     let steps = crate::bench_train::per_step(&records, "step_ms", warmup);
     let t = models::bench::Timings::from_samples(steps);
+    let median = |field: &str| {
+        models::bench::Timings::from_samples(crate::bench_train::per_step(&records, field, warmup))
+            .median_ms
+    };
     Ok(ChildReport {
         ms_per_step: t.median_ms,
+        forward_ms: median("forward_ms"),
+        backward_ms: median("backward_ms"),
+        optimizer_ms: median("optimizer_ms"),
         samples_per_s: cfg.optim.batch_size as f64 * 1e3 / t.median_ms,
         peak_bytes: memory.peak,
         start_bytes,
@@ -141,9 +152,9 @@ pub fn child(
 pub fn report(rows: &[(Setting, ChildReport)], config: &Path) -> Vec<serde_json::Value> {
     use train::memory::gib;
     println!(
-        "\n| preset | precision | checkpointing | ms/step | samples/s | peak RSS | added by the steps | plan | plan / peak |"
+        "\n| preset | precision | checkpointing | ms/step | forward / backward / optimizer ms | samples/s | peak RSS | added by the steps | plan | plan / peak |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     let mut json = Vec::new();
     for (s, r) in rows {
         let preset = s
@@ -152,10 +163,13 @@ pub fn report(rows: &[(Setting, ChildReport)], config: &Path) -> Vec<serde_json:
             .unwrap_or_else(|| config.display().to_string());
         let added = r.peak_bytes.saturating_sub(r.before_steps_bytes);
         println!(
-            "| {preset} | {} | {} | {:.1} | {:.2} | {} | {} | {} | {:.2} |",
+            "| {preset} | {} | {} | {:.1} | {:.0} / {:.0} / {:.0} | {:.2} | {} | {} | {} | {:.2} |",
             s.precision,
             s.activation_checkpointing,
             r.ms_per_step,
+            r.forward_ms,
+            r.backward_ms,
+            r.optimizer_ms,
             r.samples_per_s,
             gib(r.peak_bytes),
             gib(added),
@@ -167,6 +181,9 @@ pub fn report(rows: &[(Setting, ChildReport)], config: &Path) -> Vec<serde_json:
             "precision": s.precision,
             "activation_checkpointing": s.activation_checkpointing,
             "ms_per_step": r.ms_per_step,
+            "forward_ms": r.forward_ms,
+            "backward_ms": r.backward_ms,
+            "optimizer_ms": r.optimizer_ms,
             "samples_per_s": r.samples_per_s,
             "peak_bytes": r.peak_bytes,
             "steps_added_bytes": added,

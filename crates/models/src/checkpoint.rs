@@ -277,37 +277,93 @@ pub fn save_safetensors(
     tensors: &[(&str, &Tensor)],
     metadata: Option<HashMap<String, String>>,
 ) -> Result<()> {
-    let mut owned = Vec::with_capacity(tensors.len());
-    for (name, t) in tensors {
-        let t = t.f_to_device(tch::Device::Cpu)?.f_contiguous()?;
-        let kind = t.f_kind()?;
-        let dtype = dtype_of(kind).ok_or_else(|| ModelError::UnsupportedDtype {
-            key: (*name).to_owned(),
-            file: path.to_owned(),
-            dtype: format!("{kind:?}"),
-        })?;
-        let numel = t.numel();
-        let mut bytes = vec![0u8; numel * kind.elt_size_in_bytes()];
-        t.f_copy_data_u8(&mut bytes, numel)?;
-        let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
-        owned.push(((*name).to_owned(), dtype, shape, bytes));
-    }
-    let views = owned
+    let views = tensors
         .iter()
-        .map(|(name, dtype, shape, bytes)| {
-            safetensors::tensor::TensorView::new(*dtype, shape.clone(), bytes)
-                .map(|v| (name.clone(), v))
-                .map_err(|e| ModelError::Safetensors {
-                    path: path.to_owned(),
-                    message: e.to_string(),
-                })
+        .map(|(name, t)| {
+            let kind = t.f_kind()?;
+            let dtype = dtype_of(kind).ok_or_else(|| ModelError::UnsupportedDtype {
+                key: (*name).to_owned(),
+                file: path.to_owned(),
+                dtype: format!("{kind:?}"),
+            })?;
+            Ok(((*name).to_owned(), TensorBytes::new(t, dtype)?))
         })
         .collect::<Result<Vec<_>>>()?;
-    let bytes = safetensors::serialize(views, metadata).map_err(|e| ModelError::Safetensors {
+    let io = |source| ModelError::Io {
+        path: path.to_owned(),
+        source,
+    };
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(io)?;
+    }
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    // streamed tensor by tensor: a checkpoint never sits in memory a second time
+    safetensors::serialize_to_file(views, metadata, &tmp).map_err(|e| ModelError::Safetensors {
         path: path.to_owned(),
         message: e.to_string(),
     })?;
-    write_atomic(path, &bytes)
+    std::fs::rename(&tmp, path).map_err(io)
+}
+
+/// One tensor's bytes for the safetensors writer: borrowed from a contiguous CPU tensor, or a
+/// host copy made up front (a CUDA or strided tensor), so writing cannot fail half-way.
+struct TensorBytes {
+    tensor: Tensor,
+    host: Option<Vec<u8>>,
+    dtype: Dtype,
+    shape: Vec<usize>,
+    len: usize,
+}
+
+impl TensorBytes {
+    fn new(t: &Tensor, dtype: Dtype) -> Result<Self> {
+        let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+        let len = t.numel() * t.f_kind()?.elt_size_in_bytes();
+        let host = if t.device() == tch::Device::Cpu && t.is_contiguous() {
+            None
+        } else {
+            let c = t.f_to_device(tch::Device::Cpu)?.f_contiguous()?;
+            let mut bytes = vec![0u8; len];
+            c.f_copy_data_u8(&mut bytes, c.numel())?;
+            Some(bytes)
+        };
+        Ok(Self {
+            tensor: t.shallow_clone(),
+            host,
+            dtype,
+            shape,
+            len,
+        })
+    }
+}
+
+impl safetensors::View for TensorBytes {
+    fn dtype(&self) -> Dtype {
+        self.dtype
+    }
+
+    fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+
+    fn data(&self) -> std::borrow::Cow<'_, [u8]> {
+        if let Some(bytes) = &self.host {
+            return std::borrow::Cow::Borrowed(bytes);
+        }
+        if self.len == 0 {
+            return std::borrow::Cow::Borrowed(&[]);
+        }
+        let ptr = self.tensor.data_ptr() as *const u8;
+        // SAFETY: a contiguous CPU tensor's storage holds `len` bytes from its data pointer,
+        // and `self` keeps the tensor (and so the storage) alive while the writer reads it
+        std::borrow::Cow::Borrowed(unsafe { std::slice::from_raw_parts(ptr, self.len) })
+    }
+
+    fn data_len(&self) -> usize {
+        self.len
+    }
 }
 
 /// Writes `bytes` to `path` via `path.tmp` + rename.
@@ -333,4 +389,40 @@ pub fn read_safetensors(path: &Path) -> Result<HashMap<String, Tensor>> {
         .keys()
         .map(|k| Ok((k.to_owned(), weights.tensor(k)?)))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    #[test]
+    fn safetensors_round_trip_contiguous_strided_bf16_int_and_empty_tensors() {
+        let dir = std::env::temp_dir().join(format!("dualcot-st-{}", std::process::id()));
+        let path = dir.join("t.safetensors");
+        let f = Tensor::arange(12, (Kind::Float, Device::Cpu)).view([3, 4]);
+        let strided = f.transpose(0, 1); // not contiguous: copied before writing
+        let bf16 = (&f / 7.0).to_kind(Kind::BFloat16);
+        let ints = Tensor::arange(5, (Kind::Int64, Device::Cpu));
+        let empty = Tensor::zeros([0, 3], (Kind::Float, Device::Cpu));
+        let named = [
+            ("f", &f),
+            ("strided", &strided),
+            ("bf16", &bf16),
+            ("ints", &ints),
+            ("empty", &empty),
+        ];
+        save_safetensors(&path, &named, None).unwrap();
+        assert!(
+            !dir.join("t.safetensors.tmp").exists(),
+            "written via a temporary, renamed"
+        );
+        let back = read_safetensors(&path).unwrap();
+        for (name, t) in named {
+            let b = &back[name];
+            assert_eq!((b.size(), b.kind()), (t.size(), t.kind()), "{name}");
+            assert!(b.equal(t), "{name}");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }

@@ -14,6 +14,9 @@ pub struct MicroBatchLosses {
     pub action: f64,
     pub visual: Option<f64>,
     pub linguistic: Option<f64>,
+    /// Seconds of the forward (the loss read included) and of the backward.
+    pub forward_s: f64,
+    pub backward_s: f64,
 }
 
 /// Forward and backward of one micro-batch, its loss divided by `divisor` (the number of
@@ -26,15 +29,20 @@ pub fn micro_batch_backward(
     draws: &FlowDraws,
     divisor: f64,
 ) -> Result<MicroBatchLosses> {
+    let start = std::time::Instant::now();
     let l = policy.loss_drawn(obs, targets, aux, draws)?;
     let total = l.total.double_value(&[]);
+    let forward_s = start.elapsed().as_secs_f64();
     if total.is_finite() {
-        l.total.f_div_scalar(divisor)?.backward();
+        l.total.f_div_scalar(divisor)?.f_backward()?;
     }
+    let backward_s = start.elapsed().as_secs_f64() - forward_s;
     Ok(MicroBatchLosses {
         total,
         action: l.action,
         visual: l.visual,
         linguistic: l.linguistic,
+        forward_s,
+        backward_s,
     })
 }

@@ -31,6 +31,11 @@ pub struct StepReport {
     pub lr_factor: f64,
     /// The loss or a gradient was NaN/Inf: no update was made.
     pub skipped: bool,
+    /// Where this thread's time went: forward and backward of its micro-batches (the
+    /// replicas' run alongside), then the gradient reduction, clipping and the update.
+    pub forward_ms: f64,
+    pub backward_ms: f64,
+    pub optimizer_ms: f64,
 }
 
 /// What computes a step: the policy being trained, the frozen aux LM (when the linguistic
@@ -90,6 +95,7 @@ pub fn train_step(
             *linguistic.get_or_insert(0.0) += v / n;
         }
     }
+    let update_start = std::time::Instant::now();
     if finite {
         if let Some(r) = replicas {
             r.add_gradients_to_main()?;
@@ -110,6 +116,13 @@ pub fn train_step(
     if let Some(r) = replicas {
         r.sync()?;
     }
+    let optimizer_ms = update_start.elapsed().as_secs_f64() * 1e3;
+    let per_round = per_round.max(1);
+    // this thread computed every `per_round`-th micro-batch, starting with the first
+    let mine = results.iter().step_by(per_round);
+    let (forward_ms, backward_ms) = mine.fold((0.0, 0.0), |(f, b), r| {
+        (f + r.forward_s * 1e3, b + r.backward_s * 1e3)
+    });
     Ok(StepReport {
         step,
         loss: if finite { loss } else { f64::NAN },
@@ -119,6 +132,9 @@ pub fn train_step(
         grad_norm,
         lr_factor,
         skipped,
+        forward_ms,
+        backward_ms,
+        optimizer_ms,
     })
 }
 
