@@ -40,6 +40,20 @@ impl RawF32 {
         self.len
     }
 
+    /// The same values as `parts` consecutive, non-overlapping pieces (fewer when short), so
+    /// one large tensor can be shared out to several cores.
+    pub fn split(self, parts: usize) -> Vec<RawF32> {
+        let step = self.len.div_ceil(parts.max(1)).max(1);
+        (0..self.len)
+            .step_by(step)
+            .map(|start| RawF32 {
+                // SAFETY: `start < len`, so the offset stays inside the tensor's values
+                ptr: unsafe { self.ptr.add(start) },
+                len: step.min(self.len - start),
+            })
+            .collect()
+    }
+
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }

@@ -284,8 +284,25 @@ impl AdamW {
         // else touches them during the call
         let mut sq = unsafe { fused_cpu::sum_of_squares(raw_views()) };
         let mut sums = Vec::new();
-        for g in other.iter().copied().chain(&master_grads) {
-            // in chunks, so the f64 copy of a large gradient (an embedding) stays small
+        let cores = tch::get_num_threads().max(1) as usize;
+        for g in &master_grads {
+            // in chunks, so the f32 copy of a large bf16 gradient (an embedding) stays small
+            for chunk in g.f_split(CHUNK, 0)? {
+                let g32 = chunk.f_to_kind(Kind::Float)?.f_contiguous()?;
+                match RawF32::of(&g32).filter(|_| self.fused_cpu) {
+                    // SAFETY: `g32` is a fresh tensor held until the call returns
+                    Some(raw) => sq += unsafe { fused_cpu::sum_of_squares(raw.split(cores)) },
+                    None => sums.push(
+                        g32.f_to_kind(Kind::Double)?
+                            .f_square()?
+                            .f_sum(Kind::Double)?
+                            .f_to_device(tch::Device::Cpu)?,
+                    ),
+                }
+            }
+        }
+        for g in other.iter().copied() {
+            // in chunks, so the f64 copy of a large gradient stays small
             let flat = g.f_reshape([-1])?;
             for chunk in flat.f_split(CHUNK, 0)? {
                 sums.push(
@@ -480,16 +497,24 @@ impl MasterChunk<'_> {
                         v.len()
                     )));
                 }
-                let item = AdamWItem {
-                    param,
-                    grad,
-                    m,
-                    v,
-                    coef,
-                };
+                // one piece per core: a chunk is one tensor, and the kernel shares out items
+                let cores = tch::get_num_threads().max(1) as usize;
+                let items = param
+                    .split(cores)
+                    .into_iter()
+                    .zip(grad.split(cores))
+                    .zip(m.split(cores).into_iter().zip(v.split(cores)))
+                    .map(|((param, grad), (m, v))| AdamWItem {
+                        param,
+                        grad,
+                        m,
+                        v,
+                        coef,
+                    })
+                    .collect();
                 // SAFETY: master, gradient and moments are live, distinct (non-overlapping)
-                // tensors held by `self` until the call returns
-                unsafe { fused_cpu::adamw(vec![item]) };
+                // tensors held by `self` until the call returns, split into disjoint pieces
+                unsafe { fused_cpu::adamw(items) };
             }
             _ => {
                 let (c1, c2, hyper) = tensor_ops;
