@@ -100,8 +100,21 @@ impl DualCotPolicy {
         config: PolicyConfig,
         device: Device,
     ) -> Result<Self> {
+        Self::new_in(vlm_config, tokens, config, device, Kind::Float)
+    }
+
+    /// As [`Self::new`], with the weights created in `kind` (a 4B model in bf16 never holds
+    /// its f32 copy).
+    pub fn new_in(
+        vlm_config: &Qwen3VlConfig,
+        tokens: PromptTokens,
+        config: PolicyConfig,
+        device: Device,
+        kind: Kind,
+    ) -> Result<Self> {
         config.validate()?;
-        let vs = VarStore::new(device);
+        let mut vs = VarStore::new(device);
+        vs.set_kind(kind);
         let d = vlm_config.text_config.hidden_size;
         let vlm = Qwen3Vl::new(vs.root().set_group(GROUP_VLM) / "vlm", vlm_config)?;
         let cot = vs.root().set_group(GROUP_COT) / "cot";

@@ -48,7 +48,7 @@ impl Setup {
                         .dit
                         .clone()
                         .unwrap_or_else(|| default_dit(preset).into());
-                    let (policy, obs) = random_policy(preset, &dit, args.images, device)?;
+                    let (policy, obs) = random_policy(preset, &dit, args.images, device, kind)?;
                     let json = presets::qwen3_vl_json(preset)?;
                     (
                         policy,
@@ -150,6 +150,7 @@ fn random_policy(
     dit: &str,
     images: usize,
     device: Device,
+    kind: Kind,
 ) -> Result<(DualCotPolicy, Vec<Observation>)> {
     let cfg = presets::qwen3_vl(preset)?;
     let probe = synthetic_prompt(&cfg, [1, 14, 14], 0, device)?;
@@ -169,7 +170,7 @@ fn random_policy(
     let mut pc = PolicyConfig::libero(DitConfig::preset(dit)?, (256, 64), d);
     pc.cameras = images as i64;
     tch::manual_seed(0);
-    let policy = DualCotPolicy::new(&cfg, tokens, pc, device)?;
+    let policy = DualCotPolicy::new_in(&cfg, tokens, pc, device, kind)?;
     let pixels = probe
         .pixel_values
         .ok_or_else(|| anyhow!("synthetic prompt without pixels"))?;
@@ -225,10 +226,14 @@ fn derive(base: &DualCotPolicy, cot: CotMode, kind: Kind) -> Result<(DualCotPoli
     config.cot = cot;
     // without queries every variable comes from `base`: skip the random init
     let skip = (cot == CotMode::None).then(models::nn::skip_init);
-    let mut policy =
-        DualCotPolicy::new(&base.vlm.config, base.tokens.clone(), config, base.device())?;
+    let policy = DualCotPolicy::new_in(
+        &base.vlm.config,
+        base.tokens.clone(),
+        config,
+        base.device(),
+        kind,
+    )?;
     drop(skip);
-    cast(&mut policy, kind);
     let source = base.vs.variables();
     let mut fresh = Vec::new();
     let _guard = tch::no_grad_guard();
