@@ -301,7 +301,7 @@ impl AdamW {
                 }
             }
         }
-        for g in other.iter().copied() {
+        for g in &other {
             // in chunks, so the f64 copy of a large gradient stays small
             let flat = g.f_reshape([-1])?;
             for chunk in flat.f_split(CHUNK, 0)? {
