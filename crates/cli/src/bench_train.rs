@@ -65,16 +65,6 @@ pub struct TrainBenchArgs {
     child_setting: bool,
 }
 
-/// A per-step time (`step_ms`, `batch_ms`) of every step after the warm-up, from a run's
-/// metrics.
-pub(crate) fn per_step(records: &[serde_json::Value], field: &str, warmup: u64) -> Vec<f64> {
-    records
-        .iter()
-        .filter(|r| r["step"].as_u64().is_some_and(|s| s >= warmup))
-        .filter_map(|r| r[field].as_f64())
-        .collect()
-}
-
 /// The overrides every timed run gets: its dataset, output directory, step counts, batch,
 /// logging of every step, one checkpoint at the end, a short aux-LM pretraining.
 fn run_sets(args: &TrainBenchArgs, dataset: &Path, out: &Path) -> Vec<String> {
@@ -174,7 +164,11 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
             }
             let records = train::metrics::MetricsLog::read(&out.join(train::run::METRICS_FILE))?;
             for (k, field) in ["step_ms", "batch_ms"].into_iter().enumerate() {
-                times[c][mode][k].extend(per_step(&records, field, args.warmup));
+                times[c][mode][k].extend(crate::bench_train_settings::per_step(
+                    &records,
+                    field,
+                    args.warmup,
+                ));
             }
         }
     }

@@ -128,11 +128,10 @@ pub fn child(
         .memory
         .context("this platform does not report the process's memory (/proc/self/status)")?;
     let records = train::metrics::MetricsLog::read(&cfg.output.dir.join(train::run::METRICS_FILE))?;
-    let steps = crate::bench_train::per_step(&records, "step_ms", warmup);
+    let steps = per_step(&records, "step_ms", warmup);
     let t = models::bench::Timings::from_samples(steps);
     let median = |field: &str| {
-        models::bench::Timings::from_samples(crate::bench_train::per_step(&records, field, warmup))
-            .median_ms
+        models::bench::Timings::from_samples(per_step(&records, field, warmup)).median_ms
     };
     Ok(ChildReport {
         ms_per_step: t.median_ms,
@@ -236,4 +235,14 @@ pub fn report(rows: &[(Setting, ChildReport)], config: &Path) -> Vec<serde_json:
         }
     }
     json
+}
+
+/// A per-step time (`step_ms`, `batch_ms`) of every step after the warm-up, from a run's
+/// metrics.
+pub(crate) fn per_step(records: &[serde_json::Value], field: &str, warmup: u64) -> Vec<f64> {
+    records
+        .iter()
+        .filter(|r| r["step"].as_u64().is_some_and(|s| s >= warmup))
+        .filter_map(|r| r[field].as_f64())
+        .collect()
 }

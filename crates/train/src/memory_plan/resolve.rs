@@ -5,7 +5,7 @@
 //! weights are downloaded.
 
 use super::activations::Tokens;
-use super::PlanInput;
+use super::input::PlanInput;
 use crate::config::{ActivationCheckpointing, TeacherSection, TrainConfig};
 use crate::{Result, TrainError};
 use data::dataset::LeRobotDataset;
