@@ -4,6 +4,13 @@
 use recompute::{checkpoint, Shared};
 use tch::{Device, Kind, Tensor};
 
+/// libtorch's generator is process-wide and the tests seed and draw from it: one at a time.
+static RNG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn rng_lock() -> std::sync::MutexGuard<'static, ()> {
+    RNG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 struct Block {
     w1: Tensor,
     w2: Tensor,
@@ -71,6 +78,7 @@ fn max_rel_diff(a: &Tensor, b: &Tensor) -> f64 {
 
 #[test]
 fn gradients_equal_the_ordinary_backward() {
+    let _rng = rng_lock();
     let stack = blocks(3);
     let (plain_loss, plain) = grads(&stack, false, false);
     let (ck_loss, ck) = grads(&stack, true, false);
@@ -83,6 +91,7 @@ fn gradients_equal_the_ordinary_backward() {
 
 #[test]
 fn randomness_inside_a_segment_is_replayed() {
+    let _rng = rng_lock();
     let stack = blocks(3);
     let (plain_loss, plain) = grads(&stack, false, true);
     let (ck_loss, ck) = grads(&stack, true, true);
@@ -107,6 +116,7 @@ fn randomness_inside_a_segment_is_replayed() {
 
 #[test]
 fn weights_get_gradients_when_no_input_requires_one() {
+    let _rng = rng_lock();
     let stack = blocks(1);
     let x = Tensor::randn([4, 8], (Kind::Float, Device::Cpu));
     let b = stack[0].clone();
@@ -118,6 +128,7 @@ fn weights_get_gradients_when_no_input_requires_one() {
 
 #[test]
 fn several_inputs_and_outputs_route_their_gradients() {
+    let _rng = rng_lock();
     let a = Tensor::randn([3, 5], (Kind::Float, Device::Cpu)).set_requires_grad(true);
     let b = Tensor::randn([3, 5], (Kind::Float, Device::Cpu)).set_requires_grad(true);
     let f = |xs: &[Tensor]| vec![(&xs[0] * &xs[1]).sin(), xs[0].exp() + &xs[1]];
@@ -144,6 +155,7 @@ fn several_inputs_and_outputs_route_their_gradients() {
 
 #[test]
 fn a_failing_segment_is_an_error_naming_it() {
+    let _rng = rng_lock();
     let x = Tensor::ones([2], (Kind::Float, Device::Cpu)).set_requires_grad(true);
     let e = checkpoint(&[&x], 1, |_| Err("layer 3: bad shape".to_string())).unwrap_err();
     assert!(e.to_string().contains("layer 3: bad shape"), "{e}");
@@ -155,6 +167,7 @@ fn a_failing_segment_is_an_error_naming_it() {
 
 #[test]
 fn without_autograd_it_is_the_plain_function() {
+    let _rng = rng_lock();
     let _guard = tch::no_grad_guard();
     let x = Tensor::ones([2], (Kind::Float, Device::Cpu));
     let y = checkpoint(&[&x], 1, |xs| Ok(vec![&xs[0] * 3.0])).unwrap();
