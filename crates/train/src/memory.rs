@@ -84,8 +84,14 @@ mod tests {
     fn the_peak_is_read_and_reset() {
         let (now, peak) = rss().unwrap();
         assert!(now > 0 && peak >= now);
+        // a touched 512 MiB block raises the peak; once freed, a reset brings it back down
+        // (other tests of this binary allocate far less at the same time)
+        let block = vec![1u8; 512 << 20];
+        let (_, high) = rss().unwrap();
+        assert!(high >= now + (400 << 20), "{high} after touching 512 MiB from {now}");
+        drop(std::hint::black_box(block));
         assert!(reset_peak());
         let (_, after) = rss().unwrap();
-        assert!(after <= peak);
+        assert!(after + (256 << 20) < high, "peak {after} after the reset, {high} before");
     }
 }
