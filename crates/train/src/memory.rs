@@ -88,10 +88,16 @@ mod tests {
         // (other tests of this binary allocate far less at the same time)
         let block = vec![1u8; 512 << 20];
         let (_, high) = rss().unwrap();
-        assert!(high >= now + (400 << 20), "{high} after touching 512 MiB from {now}");
+        assert!(
+            high >= now + (400 << 20),
+            "{high} after touching 512 MiB from {now}"
+        );
         drop(std::hint::black_box(block));
         assert!(reset_peak());
         let (_, after) = rss().unwrap();
-        assert!(after + (256 << 20) < high, "peak {after} after the reset, {high} before");
+        assert!(
+            after + (256 << 20) < high,
+            "peak {after} after the reset, {high} before"
+        );
     }
 }
