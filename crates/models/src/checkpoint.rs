@@ -289,22 +289,13 @@ pub fn save_safetensors(
             Ok(((*name).to_owned(), TensorBytes::new(t, dtype)?))
         })
         .collect::<Result<Vec<_>>>()?;
-    let io = |source| ModelError::Io {
-        path: path.to_owned(),
-        source,
-    };
-    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).map_err(io)?;
-    }
-    let mut tmp = path.as_os_str().to_owned();
-    tmp.push(".tmp");
-    let tmp = PathBuf::from(tmp);
     // streamed tensor by tensor: a checkpoint never sits in memory a second time
-    safetensors::serialize_to_file(views, metadata, &tmp).map_err(|e| ModelError::Safetensors {
-        path: path.to_owned(),
-        message: e.to_string(),
-    })?;
-    std::fs::rename(&tmp, path).map_err(io)
+    write_via_tmp(path, |tmp| {
+        safetensors::serialize_to_file(views, metadata, tmp).map_err(|e| ModelError::Safetensors {
+            path: path.to_owned(),
+            message: e.to_string(),
+        })
+    })
 }
 
 /// One tensor's bytes for the safetensors writer: borrowed from a contiguous CPU tensor, or a
@@ -368,6 +359,16 @@ impl safetensors::View for TensorBytes {
 
 /// Writes `bytes` to `path` via `path.tmp` + rename.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_via_tmp(path, |tmp| {
+        std::fs::write(tmp, bytes).map_err(|source| ModelError::Io {
+            path: path.to_owned(),
+            source,
+        })
+    })
+}
+
+/// Creates `path`'s directory, has `write` fill `path.tmp`, then renames it to `path`.
+fn write_via_tmp(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let io = |source| ModelError::Io {
         path: path.to_owned(),
         source,
@@ -378,7 +379,7 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let mut tmp = path.as_os_str().to_owned();
     tmp.push(".tmp");
     let tmp = PathBuf::from(tmp);
-    std::fs::write(&tmp, bytes).map_err(io)?;
+    write(&tmp)?;
     std::fs::rename(&tmp, path).map_err(io)
 }
 

@@ -40,58 +40,56 @@ pub struct Setup {
 
 impl Setup {
     pub fn build(args: &Args, device: Device, kind: Kind) -> Result<Self> {
-        let (mut parallel, obs, weights, vlm_json, vlm_name, dit_name, fresh) =
-            match &args.checkpoint {
-                None => {
-                    let preset = args.preset.as_deref().unwrap_or("tiny");
-                    let dit = args
-                        .dit
-                        .clone()
-                        .unwrap_or_else(|| default_dit(preset).into());
-                    let (policy, obs) = random_policy(preset, &dit, args.images, device, kind)?;
-                    let json = presets::qwen3_vl_json(preset)?;
-                    (
-                        policy,
-                        obs,
-                        "random".into(),
-                        json,
-                        preset.into(),
-                        dit,
-                        vec![],
-                    )
-                }
-                Some(dir) => {
-                    let dir = runtime::checkpoint::resolve(dir)?;
-                    let loaded = LoadedPolicy::load_as(&dir, device, kind)
-                        .with_context(|| format!("loading the checkpoint {}", dir.display()))?;
-                    let obs = checkpoint_observation(&loaded, args.images)?;
-                    let json = std::fs::read_to_string(dir.join(VLM_CONFIG))
-                        .with_context(|| format!("reading {}", dir.join(VLM_CONFIG).display()))?;
-                    let dit = dit_label(&loaded.policy.config.dit);
-                    let base = loaded.policy;
-                    // A non-CoT checkpoint has no queries: its parallel row gets random ones.
-                    let (policy, fresh) = if base.config.cot == CotMode::None {
-                        derive(&base, CotMode::Both, kind)?
-                    } else {
-                        (base, vec![])
-                    };
-                    let text = &policy.vlm.config.text_config;
-                    let name = format!(
-                        "of the checkpoint ({} x {} layers)",
-                        text.hidden_size, text.num_hidden_layers
-                    );
-                    (
-                        policy,
-                        obs,
-                        dir.display().to_string(),
-                        json,
-                        name,
-                        dit,
-                        fresh,
-                    )
-                }
-            };
-        cast(&mut parallel, kind);
+        let (parallel, obs, weights, vlm_json, vlm_name, dit_name, fresh) = match &args.checkpoint {
+            None => {
+                let preset = args.preset.as_deref().unwrap_or("tiny");
+                let dit = args
+                    .dit
+                    .clone()
+                    .unwrap_or_else(|| default_dit(preset).into());
+                let (policy, obs) = random_policy(preset, &dit, args.images, device, kind)?;
+                let json = presets::qwen3_vl_json(preset)?;
+                (
+                    policy,
+                    obs,
+                    "random".into(),
+                    json,
+                    preset.into(),
+                    dit,
+                    vec![],
+                )
+            }
+            Some(dir) => {
+                let dir = runtime::checkpoint::resolve(dir)?;
+                let loaded = LoadedPolicy::load_as(&dir, device, kind)
+                    .with_context(|| format!("loading the checkpoint {}", dir.display()))?;
+                let obs = checkpoint_observation(&loaded, args.images)?;
+                let json = std::fs::read_to_string(dir.join(VLM_CONFIG))
+                    .with_context(|| format!("reading {}", dir.join(VLM_CONFIG).display()))?;
+                let dit = dit_label(&loaded.policy.config.dit);
+                let base = loaded.policy;
+                // A non-CoT checkpoint has no queries: its parallel row gets random ones.
+                let (policy, fresh) = if base.config.cot == CotMode::None {
+                    derive(&base, CotMode::Both, kind)?
+                } else {
+                    (base, vec![])
+                };
+                let text = &policy.vlm.config.text_config;
+                let name = format!(
+                    "of the checkpoint ({} x {} layers)",
+                    text.hidden_size, text.num_hidden_layers
+                );
+                (
+                    policy,
+                    obs,
+                    dir.display().to_string(),
+                    json,
+                    name,
+                    dit,
+                    fresh,
+                )
+            }
+        };
         let (non_cot, _) = derive(&parallel, CotMode::None, kind)?;
         Ok(Self {
             parallel,
@@ -209,14 +207,6 @@ fn checkpoint_observation(loaded: &LoadedPolicy, images: usize) -> Result<Vec<Ob
         state: state.as_deref(),
     })?;
     Ok(vec![obs])
-}
-
-/// Casts the policy's floating-point weights to `kind`.
-fn cast(policy: &mut DualCotPolicy, kind: Kind) {
-    match kind {
-        Kind::BFloat16 => policy.vs.bfloat16(),
-        _ => policy.vs.float(),
-    }
 }
 
 /// The same policy with another CoT mode: every variable both have is copied from `base`; the
