@@ -70,6 +70,23 @@ ensure_ffmpeg() {
   fi
 }
 
+# The NCCL process group (crates/dist) compiles against CUDA headers the torch wheel does not
+# ship; two header-only wheels (~3 MB) supply them. Only for a CUDA libtorch, and installed only
+# into the project venv: with another Python, dist builds without NCCL and this says so.
+ensure_nccl_headers() {
+  local py="$1" torch_lib="$2"
+  [[ -f "$torch_lib/libtorch_cuda.so" ]] || return 0
+  local cuda="$torch_lib/../../nvidia/cu13/include"
+  [[ -f "$cuda/crt/host_config.h" && -d "$cuda/cccl/nv" ]] && return 0
+  local wheels=("nvidia-cuda-crt==13.0.88" "nvidia-cuda-cccl==13.0.85")
+  if [[ "$py" == "$root/.venv/bin/python" ]]; then
+    echo "x: installing the CUDA headers NCCL's process group compiles against (${wheels[*]})" >&2
+    "$py" -m pip install -q --no-cache-dir --disable-pip-version-check --no-deps "${wheels[@]}" >&2
+  else
+    echo "x: $py lacks the CUDA headers for NCCL; dualcot builds without it (pip install ${wheels[*]})" >&2
+  fi
+}
+
 setup_env() {
   ensure_ffmpeg
   local py
@@ -86,6 +103,7 @@ setup_env() {
     echo "x: $py has torch $found but its library directory '${torch_lib}' does not exist" >&2
     exit 1
   fi
+  ensure_nccl_headers "$py" "$torch_lib"
   export LIBTORCH_USE_PYTORCH=1
   export PYTHON_SYS_EXECUTABLE="$py"
   export PATH="$(dirname "$py"):$PATH"

@@ -3,6 +3,7 @@
 use anyhow::Result;
 use models::pipeline::parse_device;
 use std::path::PathBuf;
+use std::sync::Arc;
 
 #[derive(clap::Args)]
 pub struct TrainArgs {
@@ -80,8 +81,18 @@ pub fn run(args: &TrainArgs) -> Result<()> {
     if args.plan {
         return plan(args, &cfg);
     }
-    let device = parse_device(&args.device)?;
-    let summary = train::run::run(&cfg, args.resume, device, !args.quiet)?;
+    let mut device = parse_device(&args.device)?;
+    // under torchrun/srun each rank trains on its own GPU: LOCAL_RANK's
+    if let (true, Some(l)) = (device.is_cuda(), dist::Launch::from_env()?) {
+        device = tch::Device::Cuda(l.local_rank);
+    }
+    let timeout = std::time::Duration::from_secs_f64(cfg.optim.dist_timeout_s);
+    let dist = Arc::new(dist::Dist::from_env(device, timeout)?);
+    if !dist.is_main() {
+        // rank 0 speaks for the job; the others write to stderr, and only on error
+        silence_stdout()?;
+    }
+    let summary = train::run::run_on(&cfg, args.resume, device, !args.quiet, dist)?;
     println!(
         "trained {} steps in {:.1} s, final loss {:.4}; checkpoint {}",
         summary.steps,
@@ -89,5 +100,16 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         summary.final_loss,
         summary.checkpoint.display()
     );
+    Ok(())
+}
+
+/// Points this process's stdout at /dev/null.
+fn silence_stdout() -> Result<()> {
+    use std::os::fd::AsRawFd;
+    let null = std::fs::OpenOptions::new().write(true).open("/dev/null")?;
+    // SAFETY: dup2 onto fd 1 with a descriptor `null` keeps open for the call
+    if unsafe { libc::dup2(null.as_raw_fd(), 1) } < 0 {
+        return Err(std::io::Error::last_os_error().into());
+    }
     Ok(())
 }

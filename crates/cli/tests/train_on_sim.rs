@@ -131,6 +131,7 @@ fn trains_on_a_recorded_dataset_with_a_tiny_hf_checkpoint() {
         policy: &policy,
         aux: Some(&aux),
         replicas: None,
+        ranks: None,
     };
     let mut losses = Vec::new();
     for step in 0..100 {

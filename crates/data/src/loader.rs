@@ -24,6 +24,10 @@ pub struct LoaderConfig {
     /// sampling that keeps every epoch the same length); `None` = every frame once.
     #[serde(skip)]
     pub pool: Option<std::sync::Arc<Vec<usize>>>,
+    /// `(rank, world)`: read only this rank's contiguous share of every batch (the batch split
+    /// into `world` equal parts), as one rank of a multi-process job does; `None` = all of it.
+    #[serde(skip)]
+    pub shard: Option<(usize, usize)>,
 }
 
 impl Default for LoaderConfig {
@@ -36,6 +40,7 @@ impl Default for LoaderConfig {
             prefetch: 4,
             drop_last: true,
             pool: None,
+            shard: None,
         }
     }
 }
@@ -130,6 +135,14 @@ pub enum Flow {
     Stop,
 }
 
+/// Rank `rank`'s contiguous share of `batch` split into `world` parts of `ceil(len / world)`
+/// (the last ones shorter, or empty, when `world` does not divide it).
+pub fn shard_of(batch: &[usize], rank: usize, world: usize) -> &[usize] {
+    let per = batch.len().div_ceil(world.max(1));
+    let start = (rank * per).min(batch.len());
+    &batch[start..(start + per).min(batch.len())]
+}
+
 /// As [`for_each_batch`], starting at batch `start` of the epoch (resuming mid-epoch) and
 /// stopping early when `consume` says so. Batch indices passed to `consume` count from the
 /// start of the epoch.
@@ -141,7 +154,14 @@ pub fn run_epoch(
     mut consume: impl FnMut(usize, Vec<Sample>) -> Result<Flow>,
 ) -> Result<()> {
     let all = epoch_batches(reader.dataset.len(), cfg, epoch);
-    let batches: Vec<Vec<usize>> = all.into_iter().skip(start).collect();
+    let batches: Vec<Vec<usize>> = all
+        .into_iter()
+        .skip(start)
+        .map(|b| match cfg.shard {
+            Some((rank, world)) => shard_of(&b, rank, world).to_vec(),
+            None => b,
+        })
+        .collect();
     let mut consume = move |i: usize, b: Vec<Sample>| consume(start + i, b);
     if cfg.workers == 0 {
         for (i, b) in batches.iter().enumerate() {

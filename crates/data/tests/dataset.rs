@@ -569,6 +569,31 @@ fn loader_is_deterministic_and_covers_the_epoch() {
         epoch_batches(ds.len(), &cfg, 1),
         epoch_batches(ds.len(), &cfg, 1)
     );
+    // two ranks read disjoint halves of every batch, which together are the batch
+    let sharded = |rank: usize| {
+        let mut seen: Vec<Vec<usize>> = Vec::new();
+        let shard_cfg = LoaderConfig {
+            shard: Some((rank, 2)),
+            ..cfg.clone()
+        };
+        for_each_batch(&reader, &shard_cfg, 0, |_, batch| {
+            seen.push(batch.iter().map(|s| s.index).collect());
+            Ok(())
+        })
+        .unwrap();
+        seen
+    };
+    let (r0, r1) = (sharded(0), sharded(1));
+    let whole: Vec<Vec<usize>> = epoch_batches(ds.len(), &cfg, 0);
+    assert_eq!(r0.len(), whole.len());
+    for ((a, b), w) in r0.iter().zip(&r1).zip(&whole) {
+        assert_eq!(
+            [a.clone(), b.clone()].concat(),
+            *w,
+            "rank 0's half, then rank 1's"
+        );
+        assert_eq!(a.len(), w.len().div_ceil(2));
+    }
 }
 
 #[test]

@@ -14,6 +14,7 @@ use models::checkpoint::{read_safetensors, save_safetensors, write_atomic, Weigh
 use runtime::layout::{
     self, OPTIMIZER, POLICY_CONFIG, POLICY_WEIGHTS, TRAINER_STATE, TRAIN_WEIGHTS,
 };
+use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use tch::nn::VarStore;
 
@@ -64,13 +65,26 @@ impl Checkpointer {
         state: &TrainerState,
         extra: &[(&str, &[u8])],
     ) -> Result<PathBuf> {
+        let tensors = SavedTensors::of(vs, optimizer, ema)?;
+        self.save_tensors(&tensors, config, state, extra)
+    }
+
+    /// As [`Self::save_with`], from the tensors themselves (gathered from the ranks that own
+    /// them, under ZeRO-1).
+    pub fn save_tensors(
+        &self,
+        tensors: &SavedTensors,
+        config: &serde_json::Value,
+        state: &TrainerState,
+        extra: &[(&str, &[u8])],
+    ) -> Result<PathBuf> {
         let final_dir = self.dir_for(state.step);
         let tmp = self
             .dir
             .join(format!("{}.tmp", layout::step_dir_name(state.step)));
         let _ = std::fs::remove_dir_all(&tmp);
         std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
-        write_checkpoint_files(&tmp, vs, config, optimizer, ema, state, extra)?;
+        write_saved(&tmp, tensors, config, state, extra)?;
         let _ = std::fs::remove_dir_all(&final_dir);
         std::fs::rename(&tmp, &final_dir).map_err(|e| TrainError::io(&final_dir, e))?;
         self.prune()?;
@@ -104,10 +118,7 @@ impl Checkpointer {
     }
 }
 
-/// Writes the files of one checkpoint into the existing directory `dir`: weights (their EMA in
-/// `policy.safetensors` when `ema` is given, the raw ones then in `train_weights.safetensors`),
-/// optimizer moments, config, the `extra` files, and the trainer state last (its presence marks
-/// a complete checkpoint). Callers write into a temporary directory and rename it.
+/// [`write_saved`] of what `vs`, `optimizer` and `ema` hold.
 pub fn write_checkpoint_files(
     dir: &Path,
     vs: &VarStore,
@@ -117,13 +128,74 @@ pub fn write_checkpoint_files(
     state: &TrainerState,
     extra: &[(&str, &[u8])],
 ) -> Result<()> {
-    let vars = weights_to_save(vs, optimizer)?;
+    write_saved(
+        dir,
+        &SavedTensors::of(vs, optimizer, ema)?,
+        config,
+        state,
+        extra,
+    )
+}
+
+/// The tensors of a checkpoint.
+pub struct SavedTensors {
+    /// Every policy weight, f32, sorted by name: the optimizer's f32 master weights where it
+    /// keeps them (mixed precision), the model's own otherwise (frozen ones widened from the
+    /// kind they were computed in).
+    pub weights: Vec<(String, tch::Tensor)>,
+    /// The AdamW moments, `m.<param>` and `v.<param>`.
+    pub moments: Vec<(String, tch::Tensor)>,
+    /// The EMA of the trainable weights, by name, when one is kept.
+    pub ema: Option<HashMap<String, tch::Tensor>>,
+}
+
+impl SavedTensors {
+    /// What `vs`, `optimizer` and `ema` hold now (shallow: nothing is copied).
+    pub fn of(vs: &VarStore, optimizer: &AdamW, ema: Option<&Ema>) -> Result<Self> {
+        let mut weights = vs
+            .variables()
+            .into_iter()
+            .map(|(name, t)| {
+                let t = match optimizer.master_of(&name) {
+                    Some(master) => master.shallow_clone(),
+                    None if t.kind() == tch::Kind::BFloat16 => t.f_to_kind(tch::Kind::Float)?,
+                    None => t,
+                };
+                Ok((name, t))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        weights.sort_by(|a, b| a.0.cmp(&b.0));
+        let ema = ema.map(|e| {
+            e.averages()
+                .into_iter()
+                .map(|(n, t)| (n.to_string(), t.shallow_clone()))
+                .collect()
+        });
+        Ok(Self {
+            weights,
+            moments: optimizer.state(),
+            ema,
+        })
+    }
+}
+
+/// Writes the files of one checkpoint into the existing directory `dir`: weights (their EMA in
+/// `policy.safetensors` when there is one, the raw ones then in `train_weights.safetensors`),
+/// optimizer moments, config, the `extra` files, and the trainer state last (its presence marks
+/// a complete checkpoint). Callers write into a temporary directory and rename it.
+pub fn write_saved(
+    dir: &Path,
+    tensors: &SavedTensors,
+    config: &serde_json::Value,
+    state: &TrainerState,
+    extra: &[(&str, &[u8])],
+) -> Result<()> {
+    let vars = &tensors.weights;
     let named: Vec<(&str, &tch::Tensor)> = vars.iter().map(|(k, t)| (k.as_str(), t)).collect();
-    match ema {
-        Some(ema) => {
+    match &tensors.ema {
+        Some(averages) => {
             save_safetensors(&dir.join(TRAIN_WEIGHTS), &named, None)?;
             // the averaged weights in place of the trained ones (frozen ones as they are)
-            let averages = ema.averages();
             let acting = vars
                 .iter()
                 .map(|(name, t)| match averages.get(name.as_str()) {
@@ -140,8 +212,11 @@ pub fn write_checkpoint_files(
         }
         None => save_safetensors(&dir.join(POLICY_WEIGHTS), &named, None)?,
     }
-    let opt_state = optimizer.state();
-    let named: Vec<(&str, &tch::Tensor)> = opt_state.iter().map(|(k, t)| (k.as_str(), t)).collect();
+    let named: Vec<(&str, &tch::Tensor)> = tensors
+        .moments
+        .iter()
+        .map(|(k, t)| (k.as_str(), t))
+        .collect();
     save_safetensors(&dir.join(OPTIMIZER), &named, None)?;
     let json = |v: &serde_json::Value| serde_json::to_string_pretty(v).unwrap_or_default();
     write_atomic(&dir.join(POLICY_CONFIG), json(config).as_bytes())?;
@@ -153,26 +228,6 @@ pub fn write_checkpoint_files(
         &dir.join(TRAINER_STATE),
         json(&state_json).as_bytes(),
     )?)
-}
-
-/// The policy's weights as a checkpoint keeps them, sorted by name, all f32: the optimizer's
-/// f32 master weights where it keeps them (mixed precision), the model's own otherwise (frozen
-/// ones widened from the kind they were computed in).
-fn weights_to_save(vs: &VarStore, optimizer: &AdamW) -> Result<Vec<(String, tch::Tensor)>> {
-    let mut vars = vs
-        .variables()
-        .into_iter()
-        .map(|(name, t)| {
-            let t = match optimizer.master_of(&name) {
-                Some(master) => master.shallow_clone(),
-                None if t.kind() == tch::Kind::BFloat16 => t.f_to_kind(tch::Kind::Float)?,
-                None => t,
-            };
-            Ok((name, t))
-        })
-        .collect::<Result<Vec<_>>>()?;
-    vars.sort_by(|a, b| a.0.cmp(&b.0));
-    Ok(vars)
 }
 
 /// Restores weights, optimizer moments and trainer state from a checkpoint directory, and the

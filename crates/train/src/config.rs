@@ -291,6 +291,18 @@ pub struct OptimSection {
     /// `f32` (default) or `bf16-mixed` (see [`Precision`]).
     #[serde(default)]
     pub precision: Precision,
+    /// Optimizer sharding over the ranks of a `torchrun`/`srun` job (`crates/train/src/ranks.rs`):
+    /// 0 (default) keeps the whole optimizer on every rank, as DDP does; 1 (ZeRO-1) gives each
+    /// rank the f32 master weights, AdamW moments and EMA of its share of the parameters only,
+    /// reduces each gradient to its owner and broadcasts the updated weights from it. No
+    /// effect in a single process.
+    #[serde(default)]
+    pub zero: u8,
+    /// Seconds a rank waits for the others (a collective, or rank 0 preparing the teacher cache
+    /// and aux LM before the first step) before it fails naming the ranks that stopped
+    /// responding. PyTorch's default is 1800.
+    #[serde(default = "dist_timeout")]
+    pub dist_timeout_s: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -350,6 +362,9 @@ fn beta2() -> f64 {
 fn floor() -> f64 {
     0.1
 }
+fn dist_timeout() -> f64 {
+    1800.0
+}
 fn nan_abort() -> u64 {
     10
 }
@@ -401,6 +416,18 @@ impl TrainConfig {
                  optim.data_parallel = {} adds the CPU replicas' gradients in the model's bf16: set \
                  optim.data_parallel = 1 (use optim.grad_accumulation for larger batches)",
                 o.data_parallel
+            ));
+        }
+        if o.zero > 1 {
+            return Err(format!(
+                "optim.zero = {}: 0 (no sharding) and 1 (optimizer state sharded) are implemented",
+                o.zero
+            ));
+        }
+        if !(o.dist_timeout_s.is_finite() && o.dist_timeout_s > 0.0) {
+            return Err(format!(
+                "optim.dist_timeout_s must be a positive number of seconds, got {}",
+                o.dist_timeout_s
             ));
         }
         if let Some(m) = o.minutes.filter(|m| !(m.is_finite() && *m > 0.0)) {

@@ -21,6 +21,8 @@ pub enum TrainError {
     Model(#[from] models::ModelError),
     #[error(transparent)]
     Policy(#[from] policy::PolicyError),
+    #[error(transparent)]
+    Dist(#[from] dist::DistError),
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
     #[error("{0}")]

@@ -8,7 +8,7 @@
 //! [`starvla_head`]), JSONL metrics ([`metrics`]) and their PNG plots ([`plots`]), the teacher or
 //! its feature cache ([`teacher`], [`teacher_cache`]), the step itself ([`step`], each thread's
 //! micro-batch in [`micro_batch`], the trainable parameters in [`params`]) and its data-parallel
-//! replicas on CPU threads ([`replicas`]). [`trainer::Trainer`] owns what a step changes and is the
+//! replicas on CPU threads ([`replicas`]) or across processes on c10d ([`ranks`]). [`trainer::Trainer`] owns what a step changes and is the
 //! one place a step happens; [`run`] is a whole `dualcot train` run, stage by stage.
 
 pub mod aux_pretrain;
@@ -28,6 +28,7 @@ pub mod micro_batch;
 pub mod optim;
 pub mod params;
 pub mod plots;
+pub mod ranks;
 pub mod replicas;
 pub mod run;
 pub mod schedule;

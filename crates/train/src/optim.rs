@@ -263,7 +263,13 @@ impl AdamW {
     /// The norm is read from the device once (the per-tensor sums stay on it until then), so
     /// a CUDA step does not wait on the host per gradient.
     pub fn clip_grad_norm(&mut self, max: Option<f64>) -> Result<f64> {
-        let _guard = tch::no_grad_guard();
+        let norm = self.grad_sq_sum()?.sqrt();
+        self.clip_to(norm, max)?;
+        Ok(norm)
+    }
+
+    /// The gradients of the master-weight parameters (flattened) and of the others.
+    fn split_grads(&self) -> Result<(Vec<Tensor>, Vec<Tensor>)> {
         let mut grads: Vec<Tensor> = Vec::new();
         let mut master_grads: Vec<Tensor> = Vec::new();
         for p in &self.params {
@@ -276,13 +282,20 @@ impl AdamW {
                 }
             }
         }
+        Ok((grads, master_grads))
+    }
+
+    /// The sum of squares of every gradient this optimizer holds (f64).
+    pub fn grad_sq_sum(&self) -> Result<f64> {
+        let _guard = tch::no_grad_guard();
+        let (grads, master_grads) = self.split_grads()?;
         let (raw, other): (Vec<&Tensor>, Vec<&Tensor>) = grads
             .iter()
             .partition(|g| self.fused_cpu && RawF32::of(g).is_some());
-        let raw_views = || raw.iter().filter_map(|g| RawF32::of(g)).collect::<Vec<_>>();
+        let raw_views = raw.iter().filter_map(|g| RawF32::of(g)).collect::<Vec<_>>();
         // SAFETY: `grads` keeps every gradient alive; each is a separate tensor, and nothing
         // else touches them during the call
-        let mut sq = unsafe { fused_cpu::sum_of_squares(raw_views()) };
+        let mut sq = unsafe { fused_cpu::sum_of_squares(raw_views) };
         let mut sums = Vec::new();
         let cores = tch::get_num_threads().max(1) as usize;
         for g in &master_grads {
@@ -319,20 +332,50 @@ impl AdamW {
                 .f_sum(Kind::Double)?
                 .f_double_value(&[])?;
         }
-        let norm = sq.sqrt();
-        if let Some(max) = max {
-            if norm > max && norm.is_finite() {
-                let scale = max / (norm + 1e-6);
-                // SAFETY: as above
-                let scale32 = scale as f32;
-                unsafe { fused_cpu::apply(raw_views(), |g| g * scale32) };
-                for g in other {
-                    let _ = g.shallow_clone().f_mul_scalar_(scale)?;
-                }
-                self.master_grad_scale = scale;
-            }
+        Ok(sq)
+    }
+
+    /// Scales the gradients down to norm `max` when their global norm `norm` is above it
+    /// (master-weight gradients by the factor the update applies as it reads them).
+    pub fn clip_to(&mut self, norm: f64, max: Option<f64>) -> Result<()> {
+        let _guard = tch::no_grad_guard();
+        let Some(max) = max else { return Ok(()) };
+        if !(norm > max && norm.is_finite()) {
+            return Ok(());
         }
-        Ok(norm)
+        let scale = max / (norm + 1e-6);
+        let (grads, _) = self.split_grads()?;
+        let (raw, other): (Vec<&Tensor>, Vec<&Tensor>) = grads
+            .iter()
+            .partition(|g| self.fused_cpu && RawF32::of(g).is_some());
+        let scale32 = scale as f32;
+        // SAFETY: `grads` keeps every gradient alive; each is a separate tensor
+        unsafe {
+            fused_cpu::apply(raw.iter().filter_map(|g| RawF32::of(g)).collect(), |g| {
+                g * scale32
+            })
+        };
+        for g in other {
+            let _ = g.shallow_clone().f_mul_scalar_(scale)?;
+        }
+        self.master_grad_scale = scale;
+        Ok(())
+    }
+
+    /// Every parameter's gradient as the update will read it, by name: the f32 sum over
+    /// micro-batches where it keeps one, else the model's gradient (made zeros where backward
+    /// gave none, so every rank has the same tensors to reduce).
+    pub fn gradients(&self) -> Result<Vec<(String, Tensor)>> {
+        self.params
+            .iter()
+            .map(|p| {
+                let g = match &p.acc {
+                    Some(acc) => acc.shallow_clone(),
+                    None => defined_grad(&p.tensor)?,
+                };
+                Ok((p.name.clone(), g))
+            })
+            .collect()
     }
 
     /// One update with every group's learning rate multiplied by `lr_factor` (the schedule).
@@ -561,6 +604,16 @@ impl AdamW {
         self.step = step;
         Ok(())
     }
+}
+
+/// `t`'s gradient; when backward gave it none, a zero one is made first (a backward of 0·Σt).
+pub fn defined_grad(t: &Tensor) -> Result<Tensor> {
+    let g = t.grad();
+    if g.defined() {
+        return Ok(g);
+    }
+    t.f_sum(t.kind())?.f_mul_scalar(0.0)?.f_backward()?;
+    Ok(t.grad())
 }
 
 /// Values per chunk where a large tensor is processed piecewise (16 Mi: 64 MiB of f32).

@@ -1,16 +1,19 @@
 //! One optimizer step of the policy: gradient accumulation over micro-batches, a NaN/Inf guard,
-//! global grad-norm clipping, the scheduled learning rate. Each step seeds libtorch's RNG from
-//! (seed, step), so the noise and flow-matching times of step k are the same whether or not the
-//! run was interrupted before it — which is what makes a resumed run equal an uninterrupted one.
+//! global grad-norm clipping, the scheduled learning rate. Micro-batch k of step s draws its
+//! noise, flow-matching times and dropout masks from libtorch's RNG seeded by (seed, s, k), so
+//! they are the same whether or not the run was interrupted before the step (a resumed run
+//! equals an uninterrupted one) and whichever thread or rank computes the micro-batch.
 
 use crate::micro_batch::{micro_batch_backward, MicroBatchLosses};
 use crate::optim::AdamW;
+use crate::ranks::Ranks;
 use crate::replicas::Replicas;
 use crate::schedule::Schedule;
 use crate::{Result, TrainError};
 use policy::flow_matching::FlowDraws;
 use policy::linguistic_cot::AuxDecoder;
 use policy::{DualCotPolicy, Observation, Targets};
+use tch::Tensor;
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -39,18 +42,29 @@ pub struct StepReport {
 }
 
 /// What computes a step: the policy being trained, the frozen aux LM (when the linguistic
-/// stream is on) and the policy's data-parallel replicas on other threads, if any.
+/// stream is on), the policy's data-parallel replicas on other threads, and the other ranks of
+/// a multi-process job, if any.
 #[derive(Clone, Copy)]
 pub struct StepModels<'a> {
     pub policy: &'a DualCotPolicy,
     pub aux: Option<&'a AuxDecoder>,
     pub replicas: Option<&'a Replicas>,
+    /// The ranks, with every trainable parameter (name, the model's tensor) in the same order
+    /// on each.
+    pub ranks: Option<(&'a Ranks, &'a [(String, Tensor)])>,
 }
 
-/// Runs step `step` over `micro_batches` (their gradients are averaged). Without replicas they
-/// run here one after another; with R replicas they go out in rounds of 1 + R computed at once,
-/// the first of a round on this thread, the others on replicas 1..R. Either way the step's
-/// randomness is drawn first, in micro-batch order, so both give the same numbers.
+/// The RNG seed of micro-batch `id` of step `step`.
+fn micro_batch_seed(seed: u64, step: u64, id: u64) -> i64 {
+    let base = seed.wrapping_mul(1_000_003).wrapping_add(step);
+    (base ^ id.wrapping_mul(0x9E37_79B9_7F4A_7C15)) as i64 & i64::MAX
+}
+
+/// Runs step `step` over `micro_batches` (their gradients are averaged, over every rank's when
+/// there are ranks). Without replicas they run here one after another; with R replicas they go
+/// out in rounds of 1 + R computed at once, the first of a round on this thread, the others on
+/// replicas 1..R. Either way each micro-batch's randomness is drawn first from its own seed,
+/// so both give the same numbers.
 pub fn train_step(
     models: &StepModels,
     opt: &mut AdamW,
@@ -60,16 +74,30 @@ pub fn train_step(
     micro_batches: &[(&[Observation], &Targets)],
 ) -> Result<StepReport> {
     let replicas = models.replicas;
-    tch::manual_seed((cfg.seed.wrapping_mul(1_000_003).wrapping_add(step)) as i64 & i64::MAX);
+    let ranks = models.ranks.map(|(r, _)| r);
+    let world = ranks.map_or(1, Ranks::world);
     opt.zero_grad();
-    let n = micro_batches.len().max(1) as f64;
+    if let Some((_, trainable)) = models.ranks {
+        // under ZeRO-1 the optimizer zeroes only the parameters this rank owns
+        for (_, t) in trainable {
+            let mut g = t.grad();
+            if g.defined() {
+                let _ = g.f_zero_()?;
+            }
+        }
+    }
+    let n = (micro_batches.len() * world).max(1) as f64;
     let mut draws = Vec::with_capacity(micro_batches.len());
-    for (_, targets) in micro_batches {
+    for (i, (_, targets)) in micro_batches.iter().enumerate() {
+        let id = ranks.map_or(i as u64, |r| r.micro_batch_id(i));
+        tch::manual_seed(micro_batch_seed(cfg.seed, step, id));
         draws.push(models.policy.flow_draws(targets)?);
     }
     let per_round = 1 + replicas.map_or(0, Replicas::len);
-    // bf16 gradients of several micro-batches are summed in the optimizer's f32 buffers
-    let accumulate_in_f32 = opt.has_masters() && micro_batches.len() > 1;
+    // bf16 gradients of several micro-batches are summed in the optimizer's f32 buffers; under
+    // ZeRO-1 only an owner has them, and every rank must reduce the same tensors: in bf16
+    let zero = ranks.is_some_and(Ranks::zero);
+    let accumulate_in_f32 = opt.has_masters() && micro_batches.len() > 1 && !zero;
     let mut results: Vec<MicroBatchLosses> = Vec::with_capacity(micro_batches.len());
     let mut draws = draws.into_iter();
     for round in micro_batches.chunks(per_round) {
@@ -82,7 +110,7 @@ pub fn train_step(
             break;
         }
     }
-    let finite =
+    let mut finite =
         results.len() == micro_batches.len() && results.iter().all(|r| r.total.is_finite());
     let (mut loss, mut action, mut visual, mut linguistic) = (0.0, 0.0, None::<f64>, None::<f64>);
     for r in results.iter().filter(|r| r.total.is_finite()) {
@@ -101,10 +129,25 @@ pub fn train_step(
             r.add_gradients_to_main()?;
         }
     }
-    let grad_norm = if finite {
-        opt.clip_grad_norm(cfg.max_grad_norm)?
-    } else {
-        f64::NAN
+    if let Some(r) = ranks {
+        // the step's losses over every rank's micro-batches, and whether all were finite
+        let local = [
+            if finite { 1.0 } else { 0.0 },
+            loss,
+            action,
+            visual.unwrap_or(0.0),
+            linguistic.unwrap_or(0.0),
+        ];
+        let all = r.sum(&local)?;
+        finite = all[0] == world as f64;
+        (loss, action) = (all[1], all[2]);
+        visual = visual.map(|_| all[3]);
+        linguistic = linguistic.map(|_| all[4]);
+    }
+    let grad_norm = match models.ranks {
+        _ if !finite => f64::NAN,
+        None => opt.clip_grad_norm(cfg.max_grad_norm)?,
+        Some((r, trainable)) => reduce_and_clip(r, trainable, opt, cfg.max_grad_norm)?,
     };
     let skipped = !finite || !grad_norm.is_finite();
     let lr_factor = schedule.factor(opt.step);
@@ -112,6 +155,9 @@ pub fn train_step(
         opt.zero_grad();
     } else {
         opt.step(lr_factor)?;
+        if let Some((r, trainable)) = models.ranks {
+            r.share_updated(trainable)?;
+        }
     }
     if let Some(r) = replicas {
         r.sync()?;
@@ -136,6 +182,31 @@ pub fn train_step(
         backward_ms,
         optimizer_ms,
     })
+}
+
+/// The gradients summed over the ranks (every rank's, or under ZeRO-1 each owner's), then
+/// clipped to `max` by their global norm, which it returns.
+fn reduce_and_clip(
+    ranks: &Ranks,
+    trainable: &[(String, Tensor)],
+    opt: &mut AdamW,
+    max: Option<f64>,
+) -> Result<f64> {
+    if !ranks.zero() {
+        // the optimizer holds every parameter: its gradients (f32 sums where it keeps them)
+        ranks.reduce_gradients(&opt.gradients()?)?;
+        return opt.clip_grad_norm(max);
+    }
+    let grads = trainable
+        .iter()
+        .map(|(name, t)| Ok((name.clone(), crate::optim::defined_grad(t)?)))
+        .collect::<Result<Vec<_>>>()?;
+    ranks.reduce_gradients(&grads)?;
+    // this rank's optimizer holds the parameters it owns: their squares summed over the ranks
+    let sq = ranks.sum(&[opt.grad_sq_sum()?])?[0];
+    let norm = sq.sqrt();
+    opt.clip_to(norm, max)?;
+    Ok(norm)
 }
 
 /// One round: `round[0]` on this thread while replica k computes `round[k + 1]`.

@@ -88,6 +88,9 @@ pub struct CacheSpec {
     pub action: String,
     /// Decoding threads while building.
     pub workers: usize,
+    /// Whether a missing or stale cache may be built here (on rank 0, or alone); otherwise it
+    /// is an error: the ranks of a job read the one rank 0 built.
+    pub may_build: bool,
 }
 
 /// Swaps a live teacher for its cache under `spec.dir`: opens (or builds) the cache of this
@@ -130,7 +133,11 @@ pub fn attach(
             .features_of(s)?
             .ok_or_else(|| TrainError::Input("the teacher gave no features to cache".into()))
     };
-    let (cache, status) = TeacherCache::open_or_build(&path, &key, &reader, spec.workers, &live)?;
+    let (cache, status) = if spec.may_build {
+        TeacherCache::open_or_build(&path, &key, &reader, spec.workers, &live)?
+    } else {
+        TeacherCache::open_built_elsewhere(&path, &key)?
+    };
     if camera >= vlm_cameras {
         cameras.remove(camera);
     }

@@ -316,6 +316,31 @@ impl TeacherCache {
         file.sync_all().map_err(io)
     }
 
+    /// The cache at `path`, which another process (rank 0) has just built for `key`: one that
+    /// is missing, stale or truncated here is an error.
+    pub fn open_built_elsewhere(path: &Path, key: &CacheKey) -> Result<(Self, CacheStatus)> {
+        let start = Instant::now();
+        let why = match Self::try_open(path, key)? {
+            Ok(cache) => {
+                let status = CacheStatus {
+                    path: path.to_owned(),
+                    frames: cache.len(),
+                    built: None,
+                    seconds: start.elapsed().as_secs_f64(),
+                };
+                return Ok((cache, status));
+            }
+            Err(Unusable::Missing) => "it is missing".to_owned(),
+            Err(Unusable::Stale(m)) => format!("it is stale: {m}"),
+            Err(Unusable::Corrupt(m)) => m,
+        };
+        Err(TrainError::Input(format!(
+            "the teacher cache rank 0 prepared at {} cannot be used here ({why}); every rank \
+             must see the same output.dir (or data.teacher_cache_dir)",
+            path.display()
+        )))
+    }
+
     /// The cache at `path` when it is up to date for `key`; otherwise (missing, stale,
     /// truncated) it is built anew from `reader` and `features`.
     pub fn open_or_build(

@@ -6,11 +6,12 @@
 //! update. How a step computes (its precision, where its gradients are reduced) changes here
 //! and in the functions it calls ([`crate::step`], [`crate::micro_batch`]), not in the loop.
 
-use crate::checkpoint::{restore, TrainerState};
+use crate::checkpoint::{restore, SavedTensors, TrainerState};
 use crate::config::{OptimSection, Precision};
 use crate::ema::Ema;
 use crate::optim::{AdamW, AdamWConfig, GroupConfig};
 use crate::params::policy_parameters;
+use crate::ranks::Ranks;
 use crate::replicas::Replicas;
 use crate::schedule::Schedule;
 use crate::step::{train_step, StepConfig, StepModels, StepReport};
@@ -18,8 +19,10 @@ use crate::{Result, TrainError};
 use models::qwen3_vl::Qwen3VlConfig;
 use policy::linguistic_cot::AuxDecoder;
 use policy::{DualCotPolicy, Observation, Targets};
+use std::collections::HashMap;
 use std::path::Path;
-use tch::Device;
+use std::sync::Arc;
+use tch::{Device, Tensor};
 
 pub struct Trainer {
     pub policy: DualCotPolicy,
@@ -27,6 +30,11 @@ pub struct Trainer {
     pub aux: Option<AuxDecoder>,
     /// Copies of the policy on other CPU threads (`optim.data_parallel` > 1).
     replicas: Option<Replicas>,
+    /// The other processes of a `torchrun`/`srun` job, when there are any.
+    ranks: Option<Ranks>,
+    /// Every trainable parameter (name, the model's tensor), sorted by name: what the ranks
+    /// reduce and share (the optimizer holds only this rank's share under ZeRO-1).
+    trainable: Vec<(String, Tensor)>,
     pub opt: AdamW,
     /// The average of the trainable weights (`optim.ema_decay`).
     pub ema: Option<Ema>,
@@ -49,10 +57,18 @@ impl Trainer {
     ///
     /// With `optim.precision = "bf16-mixed"` the optimizer first copies the f32 weights as its
     /// masters, then the policy and the aux LM are cast to bf16.
-    pub fn new(
+    pub fn new(policy: DualCotPolicy, aux: Option<AuxDecoder>, o: &OptimSection) -> Result<Self> {
+        Self::new_on(policy, aux, o, None)
+    }
+
+    /// As [`Self::new`], as one rank of `dist` when it has other ranks: rank 0's weights are
+    /// broadcast first (before any master copy), and under `optim.zero = 1` the optimizer and
+    /// EMA cover this rank's share of the parameters only.
+    pub fn new_on(
         mut policy: DualCotPolicy,
         mut aux: Option<AuxDecoder>,
         o: &OptimSection,
+        dist: Option<Arc<dist::Dist>>,
     ) -> Result<Self> {
         let group = |lr| GroupConfig {
             lr,
@@ -64,7 +80,28 @@ impl Trainer {
             eps: 1e-8,
             groups: vec![group(o.lr_vlm), group(o.lr_cot), group(o.lr_head)],
         };
-        let mut opt = AdamW::new(policy_parameters(&policy), opt_cfg)?;
+        let params = policy_parameters(&policy);
+        let trainable: Vec<(String, Tensor)> = params
+            .iter()
+            .filter(|(_, t, _)| t.requires_grad())
+            .map(|(n, t, _)| (n.clone(), t.shallow_clone()))
+            .collect();
+        let ranks = match dist.filter(|d| d.group().is_some()) {
+            Some(d) => {
+                let r = Ranks::new(d, o.zero == 1, o.data_parallel, &trainable)?;
+                let mut all: Vec<(String, Tensor)> = policy.vs.variables().into_iter().collect();
+                all.sort_by(|a, b| a.0.cmp(&b.0));
+                let tensors: Vec<Tensor> = all.into_iter().map(|(_, t)| t).collect();
+                r.broadcast_from_main(&tensors)?;
+                Some(r)
+            }
+            None => None,
+        };
+        let owned = params
+            .into_iter()
+            .filter(|(n, _, _)| ranks.as_ref().is_none_or(|r| r.owns(n)))
+            .collect();
+        let mut opt = AdamW::new(owned, opt_cfg)?;
         if o.precision == Precision::Bf16Mixed {
             opt.keep_f32_masters()?;
             policy.vs.set_kind(o.precision.compute_kind());
@@ -80,6 +117,8 @@ impl Trainer {
             policy,
             aux,
             replicas: None,
+            ranks,
+            trainable,
             opt,
             ema,
             schedule: Schedule {
@@ -147,6 +186,7 @@ impl Trainer {
             policy: &self.policy,
             aux: self.aux.as_ref(),
             replicas: self.replicas.as_ref(),
+            ranks: self.ranks.as_ref().map(|r| (r, &self.trainable[..])),
         };
         let report = train_step(
             &models,
@@ -176,6 +216,72 @@ impl Trainer {
             }
         }
         Ok(report)
+    }
+
+    /// What a checkpoint of the trainer holds, on rank 0 (or alone); `None` on the other ranks.
+    /// Under ZeRO-1 every rank must call it: the owners' master weights, moments and EMA are
+    /// gathered onto rank 0 one parameter at a time.
+    pub fn saved_tensors(&self) -> Result<Option<SavedTensors>> {
+        let main = self.ranks.as_ref().is_none_or(|r| r.rank() == 0);
+        let Some(r) = self.ranks.as_ref().filter(|r| r.zero()) else {
+            return Ok(if main {
+                Some(SavedTensors::of(
+                    &self.policy.vs,
+                    &self.opt,
+                    self.ema.as_ref(),
+                )?)
+            } else {
+                None
+            });
+        };
+        let names: Vec<String> = self.trainable.iter().map(|(n, _)| n.clone()).collect();
+        let shapes: HashMap<&str, Vec<i64>> = self
+            .trainable
+            .iter()
+            .map(|(n, t)| (n.as_str(), t.size()))
+            .collect();
+        let shape = |n: &str| shapes.get(n).cloned();
+        let trained: HashMap<String, Tensor> = self.opt.trained_weights().into_iter().collect();
+        let moments: HashMap<String, Tensor> = self.opt.state().into_iter().collect();
+        let local =
+            |map: &HashMap<String, Tensor>, key: String| map.get(&key).map(|t| t.shallow_clone());
+        let weights = r.gather_on_main(&names, |n| local(&trained, n.to_string()), shape)?;
+        let m = r.gather_on_main(&names, |n| local(&moments, format!("m.{n}")), shape)?;
+        let v = r.gather_on_main(&names, |n| local(&moments, format!("v.{n}")), shape)?;
+        let ema = match &self.ema {
+            Some(e) => {
+                let averages = e.averages();
+                let get = |n: &str| averages.get(n).map(|t| t.shallow_clone());
+                Some(r.gather_on_main(&names, get, shape)?)
+            }
+            None => None,
+        };
+        if !main {
+            return Ok(None);
+        }
+        // frozen weights from this rank's model, trainable ones from their owners
+        let mut saved = SavedTensors::of(&self.policy.vs, &self.opt, None)?;
+        for (name, t) in saved.weights.iter_mut() {
+            if let Some(gathered) = weights.get(name) {
+                *t = gathered.shallow_clone();
+            }
+        }
+        saved.moments = names
+            .iter()
+            .flat_map(|n| {
+                [
+                    (format!("m.{n}"), m[n].shallow_clone()),
+                    (format!("v.{n}"), v[n].shallow_clone()),
+                ]
+            })
+            .collect();
+        saved.ema = ema;
+        Ok(Some(saved))
+    }
+
+    /// The other ranks, when this is one rank of a multi-process job.
+    pub fn ranks(&self) -> Option<&Ranks> {
+        self.ranks.as_ref()
     }
 
     /// The trainer state a checkpoint saves: the step, and what the loop needs to continue

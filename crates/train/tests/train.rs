@@ -274,6 +274,7 @@ fn alone(s: &Setup) -> StepModels<'_> {
         policy: &s.policy,
         aux: Some(&s.aux),
         replicas: None,
+        ranks: None,
     }
 }
 
@@ -339,6 +340,7 @@ fn data_parallel_replicas_take_the_step_sequential_micro_batches_take() {
                 policy: &par.policy,
                 aux: Some(&par.aux),
                 replicas: Some(&replicas),
+                ranks: None,
             },
             &mut opt_par,
             &SCHEDULE,

@@ -6,7 +6,7 @@
 use crate::aux_pretrain::{pretrain_aux_lm, save_aux_lm, PretrainConfig};
 use crate::config::TrainConfig;
 use crate::{Result, TrainError};
-use data::cot::{CotReader, CotSource};
+use data::cot::CotReader;
 use data::dataset::LeRobotDataset;
 use models::prompt::Tokenizer;
 use policy::linguistic_cot::AuxDecoder;
@@ -15,15 +15,16 @@ use std::path::Path;
 use tch::{Device, Kind};
 
 /// The aux LM of `cfg` for a policy of CoT mode `cot`; `tokenizer` is the VLM's (in `vlm_dir`),
-/// which a pretrained-here LM shares.
+/// which a pretrained-here LM shares. Only `main` (rank 0, or a process alone) pretrains one;
+/// the other ranks load the one it saved.
 pub fn aux_lm(
     cfg: &TrainConfig,
     ds: &LeRobotDataset,
-    cot_source: &CotSource,
     tokenizer: &Tokenizer,
     vlm_dir: &Path,
     cot: CotMode,
     device: Device,
+    main: bool,
 ) -> Result<Option<AuxDecoder>> {
     let out = &cfg.output.dir;
     if !cot.linguistic() {
@@ -44,8 +45,15 @@ pub fn aux_lm(
             Kind::Float,
         )?));
     }
-    let reader_cot =
-        CotReader::new(cot_source.clone()).map_err(|e| TrainError::input(e.to_string()))?;
+    if !main {
+        return Err(TrainError::input(format!(
+            "{} has no aux LM, which rank 0 pretrains before the other ranks start; every rank \
+             must see the same output.dir",
+            aux_dir.display()
+        )));
+    }
+    let reader_cot = CotReader::new(super::dataset::cot_source(cfg))
+        .map_err(|e| TrainError::input(e.to_string()))?;
     let mut texts: Vec<String> = (0..ds.len())
         .filter_map(|i| reader_cot.cot(ds, i).ok().flatten())
         .collect();

@@ -28,9 +28,15 @@ pub struct RunData {
 
 impl RunData {
     /// Opens the dataset, checks `data.task_repeats` (before the aux LM and the teacher cache
-    /// take their minutes), finds the checkpoint to resume from (with `resume`), and writes the
-    /// normalisation the run trains with to `<out>/normalization.json`.
-    pub fn open(cfg: &TrainConfig, resume: bool, checkpointer: &Checkpointer) -> Result<Self> {
+    /// take their minutes), finds the checkpoint to resume from (with `resume`), and (with
+    /// `write`: rank 0, or a process alone) writes the normalisation the run trains with to
+    /// `<out>/normalization.json`.
+    pub fn open(
+        cfg: &TrainConfig,
+        resume: bool,
+        checkpointer: &Checkpointer,
+        write: bool,
+    ) -> Result<Self> {
         let out = &cfg.output.dir;
         let ds = LeRobotDataset::open(&cfg.data.dataset)
             .map_err(|e| TrainError::input(e.to_string()))?;
@@ -53,6 +59,7 @@ impl RunData {
             None => None,
         };
         match kept_scaling {
+            _ if !write => {}
             // byte for byte: a re-serialised copy may differ in the last digit
             Some(bytes) => models::checkpoint::write_atomic(&out.join(NORMALIZATION), &bytes)?,
             None => {

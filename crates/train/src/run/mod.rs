@@ -23,9 +23,11 @@ use crate::teacher_cache::CacheStatus;
 use crate::trainer::Trainer;
 use crate::{Result, TrainError};
 use dataset::RunData;
+use dist::Dist;
 use model::Vlm;
 use outputs::RunFiles;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 use tch::Device;
 use teacher::RunTeacher;
@@ -44,29 +46,58 @@ pub struct RunSummary {
 }
 
 pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> Result<RunSummary> {
+    run_on(cfg, resume, device, progress, Arc::new(Dist::single()))
+}
+
+/// As [`run`], as one rank of `dist` (see [`crate::ranks`]): every rank trains, rank 0 alone
+/// writes the run's files. Rank 0 prepares what the others then read from `output.dir` (the
+/// normalisation, the teacher cache, a pretrained aux LM) while they wait, so that directory
+/// must be one every rank sees, as the dataset is.
+pub fn run_on(
+    cfg: &TrainConfig,
+    resume: bool,
+    device: Device,
+    progress: bool,
+    dist: Arc<Dist>,
+) -> Result<RunSummary> {
     let start = Instant::now();
     let out = &cfg.output.dir;
-    std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
+    let main = dist.is_main();
+    check_ranks(cfg, &dist)?;
+    if main {
+        std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
+    }
     let checkpointer = Checkpointer::new(out, cfg.output.keep);
+    // rank 0 prepares (normalisation, teacher cache, aux LM) while the others wait
+    let preparation_barrier = || -> Result<()> {
+        match dist.group() {
+            Some(g) => g.barrier().map_err(|e| {
+                TrainError::input(format!(
+                    "while rank 0 prepares the run (normalisation, teacher cache, aux LM; \
+                     optim.dist_timeout_s = {} s): {}",
+                    cfg.optim.dist_timeout_s,
+                    dist.explain(e)
+                ))
+            }),
+            None => Ok(()),
+        }
+    };
+    if !main {
+        preparation_barrier()?;
+    }
 
     // data
-    let data = RunData::open(cfg, resume, &checkpointer)?;
-    let teacher = RunTeacher::prepare(cfg, &data.ds, device)?;
+    let data = RunData::open(cfg, resume, &checkpointer, main)?;
+    let teacher = RunTeacher::prepare(cfg, &data.ds, device, main)?;
     let reader = dataset::reader(cfg, &data.ds, teacher.cameras)?;
 
     // VLM, aux LM, policy
     let vlm = Vlm::open(cfg)?;
     let cot: policy::CotMode = cfg.model.cot.parse()?;
-    let cot_source = dataset::cot_source(cfg);
-    let aux = aux_lm::aux_lm(
-        cfg,
-        &data.ds,
-        &cot_source,
-        &vlm.tokenizer,
-        &vlm.dir,
-        cot,
-        device,
-    )?;
+    let aux = aux_lm::aux_lm(cfg, &data.ds, &vlm.tokenizer, &vlm.dir, cot, device, main)?;
+    if main {
+        preparation_barrier()?;
+    }
     let mut aux = aux;
     let mut policy =
         model::build_policy(cfg, &data.ds, &vlm, cot, teacher.dims, aux.as_ref(), device)?;
@@ -87,7 +118,7 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     )?;
 
     // the trainer, resumed
-    let mut trainer = Trainer::new(policy, aux, &cfg.optim)?;
+    let mut trainer = Trainer::new_on(policy, aux, &cfg.optim, Some(dist.clone()))?;
     let mut resumed_total = None;
     if let Some(dir) = &data.resume_from {
         let state = trainer.resume(dir)?;
@@ -98,13 +129,20 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
     // copies of the policy for the other cores, made after a resume so they start from its weights
     trainer.spawn_replicas(cfg.optim.data_parallel, &vlm.config, device)?;
 
-    // the run's files
-    let files = RunFiles::write(cfg, &trainer.policy.config, preprocessor_json, checkpointer)?;
-    let mut metrics = MetricsLog::open(&out.join(METRICS_FILE))?;
+    // the run's files, written by rank 0
+    let files = main
+        .then(|| RunFiles::write(cfg, &trainer.policy.config, preprocessor_json, checkpointer))
+        .transpose()?;
+    let mut metrics = main
+        .then(|| MetricsLog::open(&out.join(METRICS_FILE)))
+        .transpose()?;
 
     // the loop
-    let (loader, per_epoch) = dataset::loader(cfg, &data.ds, data.pool, data.epoch_samples)?;
-    let bar = progress.then(|| train_loop::progress_bar(cfg.optim.steps, trainer.steps));
+    let (mut loader, per_epoch) = dataset::loader(cfg, &data.ds, data.pool, data.epoch_samples)?;
+    if dist.world() > 1 {
+        loader.shard = Some((dist.rank(), dist.world()));
+    }
+    let bar = (progress && main).then(|| train_loop::progress_bar(cfg.optim.steps, trainer.steps));
     let batches = Batches {
         reader: &reader,
         loader: &loader,
@@ -116,8 +154,8 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         &batches,
         &mut trainer,
         &mut budget,
-        &files,
-        &mut metrics,
+        files.as_ref(),
+        metrics.as_mut(),
         bar.as_ref(),
     )?;
 
@@ -136,4 +174,51 @@ pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> R
         teacher_cache: teacher.cache,
         memory: end.memory,
     })
+}
+
+/// What a multi-rank run needs of its config, checked on every rank before any work: each
+/// rank's share of a batch splits into `optim.data_parallel` micro-batches, the step count does
+/// not depend on one rank's pace, and every rank runs the same config.
+fn check_ranks(cfg: &TrainConfig, dist: &Arc<Dist>) -> Result<()> {
+    let world = dist.world();
+    let o = &cfg.optim;
+    if world == 1 {
+        return Ok(());
+    }
+    if !o.batch_size.is_multiple_of(world * o.data_parallel) {
+        return Err(TrainError::input(format!(
+            "optim.batch_size = {} does not split over {world} ranks (WORLD_SIZE) × \
+             optim.data_parallel = {} micro-batches each: make it a multiple of {}",
+            o.batch_size,
+            o.data_parallel,
+            world * o.data_parallel
+        )));
+    }
+    if o.minutes.is_some() {
+        return Err(TrainError::input(format!(
+            "optim.minutes plans the step count from one process's pace; with {world} ranks set \
+             optim.steps instead"
+        )));
+    }
+    let Some(group) = dist.group() else {
+        return Ok(());
+    };
+    let bytes = serde_json::to_vec(cfg).map_err(|e| TrainError::input(e.to_string()))?;
+    let hash = crate::ranks::fnv1a(&bytes) as i64;
+    let all = group
+        .gather_values(hash)
+        .map_err(|e| TrainError::Dist(dist.explain(e)))?;
+    let differ: Vec<String> = (1..all.len())
+        .filter(|&r| all[r] != all[0])
+        .map(|r| r.to_string())
+        .collect();
+    if differ.is_empty() {
+        return Ok(());
+    }
+    Err(TrainError::input(format!(
+        "rank {} of {world}: the training config of rank(s) {} differs from rank 0's; start \
+         every rank with the same --config and overrides",
+        dist.rank(),
+        differ.join(", ")
+    )))
 }

@@ -3,7 +3,7 @@
 //! periodic checkpoints, each with the normalisation stats and the VLM's config, tokenizer and
 //! image processor exactly as training used them, so a checkpoint acts on its own.
 
-use crate::checkpoint::Checkpointer;
+use crate::checkpoint::{Checkpointer, SavedTensors};
 use crate::config::TrainConfig;
 use crate::trainer::Trainer;
 use crate::{Result, TrainError};
@@ -78,19 +78,18 @@ impl RunFiles {
         Ok(self.checkpointer.latest()?.unwrap_or_default())
     }
 
-    /// Writes the trainer's current state as a checkpoint; `budget_total` is the total
-    /// `optim.minutes` planned, once it has planned one.
-    pub fn save(&self, trainer: &Trainer, budget_total: Option<u64>) -> Result<PathBuf> {
+    /// Writes the trainer's current state (`tensors`, from [`Trainer::saved_tensors`]) as a
+    /// checkpoint; `budget_total` is the total `optim.minutes` planned, once it has planned one.
+    pub fn save(
+        &self,
+        trainer: &Trainer,
+        tensors: &SavedTensors,
+        budget_total: Option<u64>,
+    ) -> Result<PathBuf> {
         let state = trainer.state(budget_total);
         let mut extra: Vec<(&str, &[u8])> = vec![(NORMALIZATION, &self.norm_bytes)];
         extra.extend(self.carried.iter().map(|(n, b)| (*n, b.as_slice())));
-        self.checkpointer.save_with(
-            &trainer.policy.vs,
-            &self.config_json,
-            &trainer.opt,
-            trainer.ema.as_ref(),
-            &state,
-            &extra,
-        )
+        self.checkpointer
+            .save_tensors(tensors, &self.config_json, &state, &extra)
     }
 }

@@ -40,7 +40,13 @@ impl RunTeacher {
     /// The configured teacher on `ds` (a DA3 model is loaded onto `device`); with
     /// `data.teacher_cache`, its cache under `data.teacher_cache_dir` (or
     /// `<out>/teacher_cache`), opened or built now.
-    pub fn prepare(cfg: &TrainConfig, ds: &LeRobotDataset, device: Device) -> Result<Self> {
+    /// Only `main` (rank 0, or a process alone) may build the cache; the other ranks open it.
+    pub fn prepare(
+        cfg: &TrainConfig,
+        ds: &LeRobotDataset,
+        device: Device,
+        main: bool,
+    ) -> Result<Self> {
         let input = |e: data::DataError| TrainError::input(e.to_string());
         let mut cameras = cfg.data.cameras.clone();
         let teacher = match &cfg.model.teacher {
@@ -85,12 +91,13 @@ impl RunTeacher {
                 teacher: cache_key_teacher(cfg),
                 action: cfg.data.action.clone(),
                 workers: cfg.data.workers,
+                may_build: main,
             };
             attach(ds, &mut cameras, cfg.data.cameras.len(), teacher, &spec)?
         } else {
             (teacher, None)
         };
-        if let Some(c) = &cache {
+        if let Some(c) = cache.as_ref().filter(|_| main) {
             match &c.built {
                 Some(why) => println!(
                     "teacher cache: built {} ({} frames, {:.1} s; {why})",

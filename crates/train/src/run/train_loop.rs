@@ -92,19 +92,23 @@ pub struct Batches<'r> {
 
 /// Steps `trainer` until the schedule's total. A failing step, metrics record or checkpoint
 /// ends the loop with its error in [`LoopEnd::error`]; a failing loader is this function's
-/// error.
+/// error. `files` and `metrics` are rank 0's (or a process alone's); the other ranks of a job
+/// have none and only take part in the steps and in gathering checkpoints.
 pub fn train_loop(
     cfg: &TrainConfig,
     batches: &Batches,
     trainer: &mut Trainer,
     budget: &mut Budget,
-    files: &RunFiles,
-    metrics: &mut MetricsLog,
+    files: Option<&RunFiles>,
+    mut metrics: Option<&mut MetricsLog>,
     bar: Option<&ProgressBar>,
 ) -> Result<LoopEnd> {
     let o = &cfg.optim;
     let out = &cfg.output.dir;
-    let mut last_ckpt = files.latest_checkpoint()?;
+    let mut last_ckpt = match files {
+        Some(f) => f.latest_checkpoint()?,
+        None => PathBuf::new(),
+    };
     // the micro-batches of the step being gathered: `data_parallel` per loader batch
     let mut pending: Vec<(Vec<policy::Observation>, policy::Targets)> = Vec::new();
     let mut pending_batches = 0usize;
@@ -177,7 +181,7 @@ pub fn train_loop(
                     if let Some(m) = &memory {
                         record["peak_rss_bytes"] = serde_json::json!(m.peak);
                     }
-                    if let Err(e) = metrics.log(&record) {
+                    if let Some(Err(e)) = metrics.as_mut().map(|m| m.log(&record)) {
                         error = Some(e);
                         return Ok(Flow::Stop);
                     }
@@ -193,8 +197,17 @@ pub fn train_loop(
                     ));
                 }
                 if step.is_multiple_of(cfg.output.checkpoint_every) || last {
-                    match files.save(trainer, budget.total) {
-                        Ok(dir) => last_ckpt = dir,
+                    // every rank takes part (ZeRO-1 gathers the owners' state); rank 0 writes
+                    let saved =
+                        trainer
+                            .saved_tensors()
+                            .and_then(|tensors| match (files, tensors) {
+                                (Some(f), Some(t)) => f.save(trainer, &t, budget.total).map(Some),
+                                _ => Ok(None),
+                            });
+                    match saved {
+                        Ok(Some(dir)) => last_ckpt = dir,
+                        Ok(None) => return Ok(next(step, trainer)),
                         Err(e) => {
                             error = Some(e);
                             return Ok(Flow::Stop);
@@ -205,11 +218,7 @@ pub fn train_loop(
                         eprintln!("step {step}: plots not written: {e}");
                     }
                 }
-                Ok(if step >= trainer.schedule.total_steps {
-                    Flow::Stop
-                } else {
-                    Flow::Continue
-                })
+                Ok(next(step, trainer))
             },
         )
         .map_err(|e| TrainError::input(e.to_string()))?;
@@ -219,6 +228,15 @@ pub fn train_loop(
         error,
         memory,
     })
+}
+
+/// Whether the loop goes on after step `step`.
+fn next(step: u64, trainer: &Trainer) -> Flow {
+    if step >= trainer.schedule.total_steps {
+        Flow::Stop
+    } else {
+        Flow::Continue
+    }
 }
 
 /// After step `step` ended at `now`: with `optim.minutes`, plans the total anew when the

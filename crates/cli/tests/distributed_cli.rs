@@ -1,0 +1,276 @@
+//! `dualcot train` as the ranks of a job on PyTorch's c10d (Gloo on CPU): two ranks under the
+//! project venv's torchrun (`python -m torch.distributed.run --no-python`) train exactly what
+//! one process training the same global batch in the same micro-batches trains — losses,
+//! weights, EMA and AdamW moments — with the optimizer whole on every rank (`optim.zero = 0`)
+//! and sharded (`optim.zero = 1`); a 2-rank checkpoint resumed by 1 process, and the reverse,
+//! continues the single-process loss sequence. Faults: ranks whose configs differ stop before
+//! the first step; a rank killed mid-run makes the survivor exit non-zero, naming it, within
+//! the configured timeout.
+
+mod common;
+
+use common::{repo, tmp};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+const TOLERANCE: f64 = 1e-5;
+
+/// One recording shared by the tests of this file.
+fn dataset() -> &'static Path {
+    static DATA: OnceLock<PathBuf> = OnceLock::new();
+    DATA.get_or_init(|| {
+        let d = tmp("dist-demos");
+        common::record_goal_demos(&d);
+        d
+    })
+}
+
+/// The training arguments of every run here: a constant learning rate after one warm-up step
+/// (so a run of 3 steps resumed to 6 follows the schedule of one of 6), an EMA, checkpoints
+/// every 3 steps.
+fn train_args(out: &Path, steps: u64, extra: &[&str]) -> Vec<String> {
+    let mut args: Vec<String> = ["train", "--config", "configs/sim_tiny.toml", "--quiet"]
+        .map(String::from)
+        .to_vec();
+    let sets = [
+        format!("data.dataset={}", dataset().display()),
+        format!("output.dir={}", out.display()),
+        format!("optim.steps={steps}"),
+        "optim.batch_size=4".into(),
+        "optim.warmup_steps=1".into(),
+        "optim.lr_floor=1.0".into(),
+        "optim.ema_decay=0.9".into(),
+        "model.aux_pretrain_steps=5".into(),
+        "model.repeated_diffusion_steps=1".into(),
+        "output.checkpoint_every=3".into(),
+        "output.log_every=1".into(),
+        "data.workers=0".into(),
+    ];
+    for s in sets.iter().map(String::as_str).chain(extra.iter().copied()) {
+        args.extend(["--set".to_string(), s.to_string()]);
+    }
+    args
+}
+
+fn check(out: Output, what: &str) -> Output {
+    assert!(
+        out.status.success(),
+        "{what} exited {}:\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// One process; its batches split in two micro-batches, as two ranks split them.
+fn alone(out: &Path, steps: u64, extra: &[&str], resume: bool) {
+    let mut args = train_args(out, steps, &[&["optim.data_parallel=2"], extra].concat());
+    if resume {
+        args.push("--resume".into());
+    }
+    check(
+        common::dualcot().args(&args).output().unwrap(),
+        "one process",
+    );
+}
+
+/// Two ranks under torchrun.
+fn under_torchrun(out: &Path, steps: u64, extra: &[&str], resume: bool) {
+    let python = std::env::var("PYTHON_SYS_EXECUTABLE")
+        .expect("PYTHON_SYS_EXECUTABLE: the venv's python with torch (./x sets it)");
+    let port = free_port();
+    let mut args = train_args(out, steps, extra);
+    if resume {
+        args.push("--resume".into());
+    }
+    let o = Command::new(python)
+        .current_dir(repo())
+        .args(["-m", "torch.distributed.run", "--nproc-per-node", "2"])
+        .arg(format!("--master-port={port}"))
+        .arg("--no-python")
+        .arg(env!("CARGO_BIN_EXE_dualcot"))
+        .args(&args)
+        .output()
+        .unwrap();
+    check(o, "torchrun with 2 ranks");
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+fn losses(out: &Path) -> BTreeMap<u64, f64> {
+    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .map(|v| (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap()))
+        .collect()
+}
+
+fn checkpoint(out: &Path, step: u64) -> PathBuf {
+    out.join(format!("checkpoints/step-{step:08}"))
+}
+
+/// max |Δ| over every tensor of `file` in two checkpoints, which must hold the same names.
+fn max_diff(a: &Path, b: &Path, file: &str) -> f64 {
+    let read = |d: &Path| models::checkpoint::read_safetensors(&d.join(file)).unwrap();
+    let (x, y) = (read(a), read(b));
+    let mut names: Vec<&String> = x.keys().collect();
+    names.sort();
+    let mut other: Vec<&String> = y.keys().collect();
+    other.sort();
+    assert_eq!(names, other, "{file}: the same tensors");
+    names
+        .iter()
+        .map(|n| (&x[*n] - &y[*n]).abs().max().double_value(&[]))
+        .fold(0.0, f64::max)
+}
+
+fn assert_same_run(reference: &Path, run: &Path, step: u64, what: &str) {
+    let (l0, l1) = (losses(reference), losses(run));
+    assert_eq!(
+        l0.keys().collect::<Vec<_>>(),
+        l1.keys().collect::<Vec<_>>(),
+        "{what}: steps"
+    );
+    for (k, a) in &l0 {
+        assert!(
+            (a - l1[k]).abs() <= TOLERANCE,
+            "{what}: step {k} loss {a} vs {}",
+            l1[k]
+        );
+    }
+    let (c0, c1) = (checkpoint(reference, step), checkpoint(run, step));
+    for file in [
+        "policy.safetensors",
+        "train_weights.safetensors",
+        "optimizer.safetensors",
+    ] {
+        let d = max_diff(&c0, &c1, file);
+        println!("{what}: {file} max |Δ| = {d:.2e}");
+        assert!(d <= TOLERANCE, "{what}: {file} differs by {d}");
+    }
+}
+
+#[test]
+fn two_ranks_train_what_one_process_trains() {
+    let reference = tmp("dist-one");
+    alone(&reference, 3, &[], false);
+    for zero in ["0", "1"] {
+        let run = tmp(&format!("dist-two-zero{zero}"));
+        under_torchrun(&run, 3, &[&format!("optim.zero={zero}")], false);
+        assert_same_run(&reference, &run, 3, &format!("2 ranks, zero = {zero}"));
+        // rank 0 alone wrote the run's files
+        assert_eq!(losses(&run).len(), 3, "one metrics line per step");
+    }
+}
+
+#[test]
+fn a_checkpoint_resumes_with_another_world_size() {
+    let reference = tmp("dist-six");
+    alone(&reference, 6, &[], false);
+    // 2 ranks (ZeRO-1) for 3 steps, then 1 process to 6
+    let a = tmp("dist-two-then-one");
+    under_torchrun(&a, 3, &["optim.zero=1"], false);
+    alone(&a, 6, &[], true);
+    assert_same_run(&reference, &a, 6, "2 ranks, then 1 process");
+    // 1 process for 3 steps, then 2 ranks (ZeRO-1) to 6
+    let b = tmp("dist-one-then-two");
+    alone(&b, 3, &[], false);
+    under_torchrun(&b, 6, &["optim.zero=1"], true);
+    assert_same_run(&reference, &b, 6, "1 process, then 2 ranks");
+}
+
+/// Two ranks started by hand (rank 0 hosts the store, as under srun), each with its own extra
+/// settings.
+fn spawn_ranks(out: &Path, steps: u64, extra: [&[&str]; 2]) -> Vec<std::process::Child> {
+    let port = free_port().to_string();
+    (0..2)
+        .map(|rank| {
+            common::dualcot()
+                .args(train_args(out, steps, extra[rank]))
+                .envs([
+                    ("RANK", rank.to_string()),
+                    ("WORLD_SIZE", "2".into()),
+                    ("LOCAL_RANK", rank.to_string()),
+                    ("LOCAL_WORLD_SIZE", "2".into()),
+                    ("MASTER_ADDR", "127.0.0.1".into()),
+                    ("MASTER_PORT", port.clone()),
+                ])
+                .stdout(Stdio::piped())
+                .stderr(Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect()
+}
+
+#[test]
+fn ranks_with_different_configs_stop_before_the_first_step() {
+    let out = tmp("dist-mismatch");
+    let children = spawn_ranks(&out, 3, [&[], &["optim.lr_head=0.5"]]);
+    let outs: Vec<Output> = children
+        .into_iter()
+        .map(|c| c.wait_with_output().unwrap())
+        .collect();
+    for (rank, o) in outs.iter().enumerate() {
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success(), "rank {rank} exited 0");
+        assert!(
+            err.contains("the training config of rank(s) 1 differs from rank 0's"),
+            "rank {rank}: {err}"
+        );
+    }
+    assert!(
+        !out.join("metrics.jsonl").exists(),
+        "no step was taken, no metrics written"
+    );
+}
+
+#[test]
+fn a_killed_rank_is_named_by_the_survivor_within_the_timeout() {
+    let out = tmp("dist-killed");
+    let timeout = ["optim.dist_timeout_s=20"];
+    let mut children = spawn_ranks(&out, 100_000, [&timeout, &timeout]);
+    // wait for rank 0's first logged steps
+    let start = Instant::now();
+    while losses_if_any(&out) < 2 {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no steps were logged"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    children[1].kill().unwrap();
+    let killed = Instant::now();
+    let mut survivor = children.remove(0);
+    let status = loop {
+        if let Some(s) = survivor.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            killed.elapsed() < Duration::from_secs(40),
+            "rank 0 still running 40 s after rank 1 was killed"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let err = survivor.wait_with_output().unwrap().stderr;
+    let err = String::from_utf8_lossy(&err);
+    assert!(!status.success(), "rank 0 exited 0");
+    assert!(err.contains("rank 0 of 2"), "{err}");
+    assert!(err.contains("rank 1 stopped responding"), "{err}");
+    let _ = children[0].wait();
+}
+
+fn losses_if_any(out: &Path) -> usize {
+    std::fs::read_to_string(out.join("metrics.jsonl"))
+        .map(|t| t.lines().count())
+        .unwrap_or(0)
+}

@@ -1,0 +1,2 @@
+#pragma once
+// (nothing from gloo/algorithm.h is named by ProcessGroupGloo.hpp)

@@ -1,0 +1,2 @@
+#pragma once
+// (nothing from gloo/common/error.h is named by ProcessGroupGloo.hpp)
