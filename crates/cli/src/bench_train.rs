@@ -3,6 +3,7 @@
 //! 1,2`, one copy of the policy against two on as many threads, alternating in the same run.
 //! Each step's time is what `dualcot train` logs as `step_ms` (loading + batching + the step);
 //! `batch_ms` is the batching part on the training thread, where the live teacher runs.
+//! `--nproc 1,2` times process layouts instead ([`crate::bench_train_ranks`]).
 
 use anyhow::{bail, Context, Result};
 use models::bench::Timings;
@@ -60,6 +61,11 @@ pub struct TrainBenchArgs {
     /// Camera resolution of the dataset recorded when `--dataset` is not given.
     #[arg(long, default_value_t = 64)]
     res: u32,
+    /// Rank counts to time `dualcot train` with under torchrun (Gloo, one libtorch thread per
+    /// rank), e.g. `1,2`, next to one process with `optim.data_parallel` = the largest and one
+    /// with that many libtorch threads.
+    #[arg(long, value_delimiter = ',')]
+    nproc: Vec<usize>,
     /// Internal: run one setting of the grid and report it as JSON.
     #[arg(long, hide = true)]
     child_setting: bool,
@@ -110,6 +116,23 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
             d
         }
     };
+    if !args.nproc.is_empty() {
+        let mut sets = run_sets(args, &dataset, &scratch);
+        sets.retain(|s| !s.starts_with("output.dir="));
+        sets.extend(args.overrides.iter().cloned());
+        let bench = crate::bench_train_ranks::RanksBench {
+            config: args.config.clone(),
+            batch_size: args.batch_size,
+            steps: args.steps,
+            warmup: args.warmup,
+            rounds: args.rounds,
+            json: args.json,
+            sets,
+        };
+        let r = crate::bench_train_ranks::run(&bench, &args.nproc, &dataset, &scratch);
+        let _ = std::fs::remove_dir_all(&scratch);
+        return r;
+    }
     if !(args.precision.is_empty()
         && args.activation_checkpointing.is_empty()
         && args.vlm_preset.is_empty())

@@ -122,7 +122,7 @@ pub fn child(
     let frames = train::memory_plan::FrameSource {
         assumed: (224, 224),
     };
-    let plan = train::memory_plan::plan(&train::memory_plan::resolve(cfg, frames, None)?);
+    let plan = train::memory_plan::plan(&train::memory_plan::resolve(cfg, frames, None, 1)?);
     let summary = train::run::run(cfg, false, device, false)?;
     let memory = summary
         .memory

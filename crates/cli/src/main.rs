@@ -11,6 +11,7 @@ mod bench_latency;
 mod bench_reference;
 mod bench_serve;
 mod bench_train;
+mod bench_train_ranks;
 mod bench_train_settings;
 mod data_cmd;
 mod demo;

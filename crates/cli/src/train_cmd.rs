@@ -35,9 +35,20 @@ pub struct TrainArgs {
     /// With --plan: end with one JSON object {"total_bytes", "by_part", "max_batch", ...}.
     #[arg(long, requires = "plan")]
     json: bool,
+    /// With --plan: plan one of N ranks (one GPU each), each taking optim.batch_size / N.
+    #[arg(long, requires = "plan", default_value_t = 1)]
+    world_size: usize,
+    /// With --plan: optim.zero for the plan (0: whole optimizer per rank, 1: sharded).
+    #[arg(long, requires = "plan")]
+    zero: Option<u8>,
 }
 
 fn plan(args: &TrainArgs, cfg: &train::config::TrainConfig) -> Result<()> {
+    let mut cfg = cfg.clone();
+    if let Some(z) = args.zero {
+        cfg.optim.zero = z;
+    }
+    let cfg = &cfg;
     let memory = args
         .memory
         .as_deref()
@@ -50,10 +61,11 @@ fn plan(args: &TrainArgs, cfg: &train::config::TrainConfig) -> Result<()> {
         .and_then(|(h, w)| Some((h.trim().parse().ok()?, w.trim().parse().ok()?)))
         .ok_or_else(|| anyhow::anyhow!("--frame `{}` is not HEIGHTxWIDTH", args.frame))?;
     let frames = train::memory_plan::FrameSource { assumed: (h, w) };
-    let input = train::memory_plan::resolve(cfg, frames, memory)?;
+    let input = train::memory_plan::resolve(cfg, frames, memory, args.world_size)?;
     let plan = train::memory_plan::plan(&input);
     println!(
-        "memory plan of {} ({}, activation checkpointing {}, micro-batch {})",
+        "memory plan of {} ({}, activation checkpointing {}, micro-batch {}, per device of {} \
+         rank(s), ZeRO-{})",
         args.config.display(),
         cfg.optim.precision.name(),
         if input.checkpointing {
@@ -61,7 +73,9 @@ fn plan(args: &TrainArgs, cfg: &train::config::TrainConfig) -> Result<()> {
         } else {
             "none"
         },
-        input.micro_batch
+        input.micro_batch,
+        input.world_size,
+        u8::from(input.zero)
     );
     print!("{}", train::memory_plan::render(&plan, &input.notes));
     if let Some(c) = input.teacher_cache_bytes {

@@ -274,3 +274,36 @@ fn losses_if_any(out: &Path) -> usize {
         .map(|t| t.lines().count())
         .unwrap_or(0)
 }
+
+#[test]
+fn bench_train_times_ranks_next_to_one_process() {
+    let python =
+        std::env::var("PYTHON_SYS_EXECUTABLE").expect("PYTHON_SYS_EXECUTABLE (./x sets it)");
+    let out = common::dualcot()
+        .args([
+            "bench", "train", "--nproc", "1,2", "--steps", "2", "--warmup", "1",
+        ])
+        .args(["--batch-size", "4", "--rounds", "1", "--json", "--dataset"])
+        .arg(dataset())
+        .env("DUALCOT_PYTHON", python)
+        .output()
+        .unwrap();
+    let out = check(out, "bench train --nproc 1,2");
+    let text = String::from_utf8_lossy(&out.stdout);
+    let last: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+    let rows = last["rows"].as_array().unwrap();
+    let layouts: Vec<(u64, u64, u64)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r["ranks"].as_u64().unwrap(),
+                r["data_parallel"].as_u64().unwrap(),
+                r["threads_per_process"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(layouts, [(1, 1, 1), (2, 1, 1), (0, 2, 1), (0, 1, 2)]);
+    assert!(rows
+        .iter()
+        .all(|r| r["samples_per_s"].as_f64().unwrap() > 0.0));
+}

@@ -3,8 +3,8 @@
 //! and every failure (a peer gone, a timeout, a shape the backend refuses) is an error naming
 //! this rank and the operation.
 
+use crate::error::{DistError, Result};
 use crate::ffi::{self, ERR_LEN};
-use crate::{DistError, Result};
 use std::ffi::{c_char, c_void, CString};
 use std::time::Duration;
 use tch::Tensor;

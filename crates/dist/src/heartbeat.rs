@@ -3,9 +3,9 @@
 //! peer is gone (Gloo reports a closed socket, a timeout names no rank); comparing the counters
 //! over two periods does.
 
+use crate::error::Result;
 use crate::group::Store;
 use crate::launch::Launch;
-use crate::Result;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread;
@@ -51,7 +51,9 @@ impl Heartbeat {
                         }
                     }
                 })
-                .map_err(|e| crate::DistError::Launch(format!("starting the heartbeat: {e}")))?
+                .map_err(|e| {
+                    crate::error::DistError::Launch(format!("starting the heartbeat: {e}"))
+                })?
         };
         Ok(Self {
             store,

@@ -4,7 +4,7 @@
 //! `SLURM_NTASKS`, `SLURM_LOCALID`, `SLURM_NTASKS_PER_NODE`, with `MASTER_ADDR` and
 //! `MASTER_PORT` set by the job script). Neither present: a single process.
 
-use crate::{DistError, Result};
+use crate::error::{DistError, Result};
 
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Launcher {

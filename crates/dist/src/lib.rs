@@ -11,34 +11,19 @@
 //! fails the error can name the ranks that stopped responding.
 
 mod buckets;
+mod error;
 mod ffi;
 mod group;
 mod heartbeat;
 pub mod launch;
 
 pub use buckets::DEFAULT_BUCKET_BYTES;
+pub use error::{DistError, Result};
 pub use group::{Backend, ProcessGroup, ReduceOp, Store};
 pub use launch::{Launch, Launcher};
 
 use std::time::Duration;
 use tch::Device;
-
-#[derive(Debug, thiserror::Error)]
-pub enum DistError {
-    #[error("{0}")]
-    Launch(String),
-    #[error("the distributed store: {0}")]
-    Store(String),
-    #[error("rank {rank} of {world}: {op} failed: {message}")]
-    Collective {
-        rank: usize,
-        world: usize,
-        op: &'static str,
-        message: String,
-    },
-}
-
-pub type Result<T> = std::result::Result<T, DistError>;
 
 /// Whether this build has the NCCL backend (it needs a libtorch with CUDA at build time).
 pub fn nccl_built() -> bool {

@@ -14,6 +14,10 @@ fn da3_large_config() -> PathBuf {
 }
 
 fn paper_plan(name: &str, sets: &[&str]) -> MemoryPlan {
+    paper_plan_on(name, sets, 1)
+}
+
+fn paper_plan_on(name: &str, sets: &[&str], world: usize) -> MemoryPlan {
     let path = Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../configs/{name}.toml"));
     let mut all = vec![
         "model.vlm_preset=qwen3vl-4b".to_string(),
@@ -25,7 +29,38 @@ fn paper_plan(name: &str, sets: &[&str]) -> MemoryPlan {
     let frames = FrameSource {
         assumed: (224, 224),
     };
-    plan(&resolve(&cfg, frames, Some(80 << 30)).unwrap())
+    plan(&resolve(&cfg, frames, Some(80 << 30), world).unwrap())
+}
+
+#[test]
+fn zero_1_shards_the_masters_and_moments_over_the_ranks() {
+    // GR1's global 256 over 8 ranks: 32 per device, one micro-batch each
+    let sets = ["optim.batch_size=256", "optim.grad_accumulation=1"];
+    let z0 = paper_plan_on("paper_gr1", &[&sets[..], &["optim.zero=0"]].concat(), 8);
+    let z1 = paper_plan_on("paper_gr1", &[&sets[..], &["optim.zero=1"]].concat(), 8);
+    let n = trained(&z1);
+    assert_eq!(z0.by_part["optimizer_moments"], 8 * n);
+    assert_eq!(z1.by_part["optimizer_moments"], (8 * n).div_ceil(8));
+    assert_eq!(z1.by_part["master_weights"], (4 * n).div_ceil(8));
+    assert_eq!(
+        z1.by_part["gradients"], z0.by_part["gradients"],
+        "ZeRO-1 keeps every gradient"
+    );
+    assert_eq!(z1.by_part["communication_buckets"], 25 << 20);
+    assert_eq!(z1.by_part["activations"], z0.by_part["activations"]);
+    let saved = z0.total_bytes - z1.total_bytes;
+    assert_eq!(saved, 12 * n - (4 * n).div_ceil(8) - (8 * n).div_ceil(8));
+    // a batch that does not split over the ranks is named
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/paper_gr1.toml");
+    let cfg = TrainConfig::load(&path, &["optim.batch_size=12".to_string()]).unwrap();
+    let frames = FrameSource {
+        assumed: (224, 224),
+    };
+    let e = resolve(&cfg, frames, None, 8).unwrap_err().to_string();
+    assert!(
+        e.contains("optim.batch_size = 12 does not split over 8 rank(s)"),
+        "{e}"
+    );
 }
 
 fn trained(p: &MemoryPlan) -> u64 {

@@ -24,6 +24,10 @@ pub struct PlanInput {
     pub checkpointing: bool,
     /// Samples per micro-batch on this device.
     pub micro_batch: i64,
+    /// Ranks the run is planned for (one device each).
+    pub world_size: i64,
+    /// ZeRO-1: master weights and moments sharded over the ranks.
+    pub zero: bool,
     pub grad_accumulation: i64,
     /// The device's memory, when known.
     pub memory: Option<u64>,

@@ -28,7 +28,7 @@ pub struct ModuleRow {
 pub struct MemoryPlan {
     pub modules: Vec<ModuleRow>,
     /// Bytes by part: weights, master_weights, gradients, gradient_sums, optimizer_moments,
-    /// optimizer_scratch, activations, runtime.
+    /// optimizer_scratch, communication_buckets, activations, runtime.
     pub by_part: BTreeMap<String, u64>,
     /// Activation bytes of one sample by module (what a batch multiplies).
     pub activations_per_sample: BTreeMap<String, u64>,
@@ -86,18 +86,34 @@ pub fn plan(p: &PlanInput) -> MemoryPlan {
     let mut put = |k: &str, v: i64| {
         by_part.insert(k.to_string(), v.max(0) as u64);
     };
+    // ZeRO-1: each rank keeps the masters and moments of its share (by parameter: the plan
+    // takes an even split; the largest tensor bounds how uneven it can be)
+    let shard = |n: i64| {
+        if p.zero {
+            (n + p.world_size - 1) / p.world_size
+        } else {
+            n
+        }
+    };
     put("weights", b * all);
-    put("master_weights", if mixed { 4 * trained } else { 0 });
+    put("master_weights", if mixed { shard(4 * trained) } else { 0 });
     put("gradients", b * trained);
     put(
         "gradient_sums",
-        if mixed && p.grad_accumulation > 1 {
+        // under ZeRO-1 every rank reduces the same (model-dtype) gradients: no f32 sums
+        if mixed && p.grad_accumulation > 1 && !p.zero {
             4 * trained
         } else {
             0
         },
     );
-    put("optimizer_moments", 8 * trained);
+    put("optimizer_moments", shard(8 * trained));
+    // the flattened copy of one gradient bucket a collective works on
+    let bucket = dist::DEFAULT_BUCKET_BYTES as i64;
+    put(
+        "communication_buckets",
+        if p.world_size > 1 { bucket } else { 0 },
+    );
     // mixed: one chunk of f32 gradient and its f64 square sum at a time; f32: the fused update
     // works in place
     let chunk = largest_trained.min(1 << 24);

@@ -28,8 +28,24 @@ const ASSUMED_INSTRUCTION_TOKENS: i64 = 24;
 /// LIBERO's action and state widths, assumed without a dataset.
 const ASSUMED_DIMS: (i64, Option<i64>) = (7, Some(8));
 
-pub fn resolve(cfg: &TrainConfig, frames: FrameSource, memory: Option<u64>) -> Result<PlanInput> {
+/// The plan's inputs for one of `world_size` ranks (devices), each taking its share of
+/// `optim.batch_size`.
+pub fn resolve(
+    cfg: &TrainConfig,
+    frames: FrameSource,
+    memory: Option<u64>,
+    world_size: usize,
+) -> Result<PlanInput> {
     let mut notes = Vec::new();
+    let o = &cfg.optim;
+    let split = world_size.max(1) * o.data_parallel.max(1);
+    if !o.batch_size.is_multiple_of(split) {
+        return Err(TrainError::input(format!(
+            "optim.batch_size = {} does not split over {world_size} rank(s) × \
+             optim.data_parallel = {}",
+            o.batch_size, o.data_parallel
+        )));
+    }
     let vlm = match &cfg.model.vlm_preset {
         Some(p) => models::presets::qwen3_vl(p)?,
         None => Qwen3VlConfig::from_file(&cfg.model.vlm.join("config.json"))?,
@@ -137,7 +153,9 @@ pub fn resolve(cfg: &TrainConfig, frames: FrameSource, memory: Option<u64>) -> R
         tokens,
         precision: cfg.optim.precision,
         checkpointing: cfg.model.activation_checkpointing == ActivationCheckpointing::Layers,
-        micro_batch: (cfg.optim.batch_size / cfg.optim.data_parallel.max(1)) as i64,
+        micro_batch: (cfg.optim.batch_size / split) as i64,
+        world_size: world_size.max(1) as i64,
+        zero: cfg.optim.zero == 1 && world_size > 1,
         grad_accumulation: cfg.optim.grad_accumulation as i64,
         memory,
         notes,
