@@ -11,6 +11,9 @@
 #      its memory plan fits (freezing the vision tower when even one sample does not), with
 #      the peak device memory beside the plan                 train --plan, bench train
 #   4. the policy server under concurrent clients            bench serve
+#   5. two data-parallel ranks under torchrun (NCCL on two GPUs, Gloo with --device cpu)
+#      against one process splitting the same batches; with two GPUs, samples/s of 1 and 2
+#      ranks                                                   train, bench train --nproc
 #
 # It writes gpu-check.json and gpu-check.md under --out (default $OUT, else ./gpu-check).
 # `--device cpu --quick` runs the same steps on small presets on a CPU (what CI runs).
@@ -127,8 +130,39 @@ step "serving (a tiny checkpoint trained here)"
   --requests "$serve_requests" --repeats 1 --warmup 1 --json | tee "$work/serve.txt" >&2
 serve="$(last_json "$work/serve.txt")"
 
+gpus=0
+if [[ "$device" == cuda* ]] && command -v nvidia-smi >/dev/null; then
+  gpus=$(nvidia-smi -L | wc -l)
+fi
+ranks='{"run": false, "why": "needs two GPUs"}'
+if [[ "$device" == cpu || $gpus -ge 2 ]]; then
+  backend=$([[ "$device" == cpu ]] && echo gloo || echo nccl)
+  step "2 data-parallel ranks ($backend) against one process"
+  rank_sets=(--config "$cfg" --device "$device" --quiet --set "data.dataset=$work/demos"
+             --set optim.steps=3 --set optim.batch_size=4 --set optim.warmup_steps=1
+             --set model.aux_pretrain_steps=4 --set output.log_every=1)
+  "$bin" train "${rank_sets[@]}" --set "output.dir=$work/one" --set optim.data_parallel=2 >/dev/null
+  "$python" -m torch.distributed.run --nproc-per-node 2 --no-python "$bin" train \
+    "${rank_sets[@]}" --set "output.dir=$work/two" >/dev/null
+  scaling='null'
+  if ((gpus >= 2)); then
+    "$bin" bench train --config "$cfg" --nproc 1,2 --device "$device" --steps 20 --warmup 3 \
+      --batch-size 8 --json | tee "$work/ranks.txt" >&2
+    scaling="$(last_json "$work/ranks.txt")"
+  fi
+  ranks=$(ONE="$work/one/metrics.jsonl" TWO="$work/two/metrics.jsonl" BACKEND="$backend" \
+    SCALING="$scaling" "$python" -c '
+import json, os
+read = lambda p: {r["step"]: r["loss"] for r in map(json.loads, open(p))}
+a, b = read(os.environ["ONE"]), read(os.environ["TWO"])
+print(json.dumps({"run": True, "backend": os.environ["BACKEND"], "steps": sorted(a),
+                  "loss_max_abs_diff": max(abs(a[k] - b[k]) for k in a),
+                  "scaling": json.loads(os.environ["SCALING"])}))')
+  echo "$ranks" >&2
+fi
+
 step "report"
-PARITY="$parity" LATENCY="$latency" PLAN="$plan" TRAIN="$train" SERVE="$serve" \
+PARITY="$parity" LATENCY="$latency" PLAN="$plan" TRAIN="$train" SERVE="$serve" RANKS="$ranks" \
 DEVICE="$device" BATCH="$batch" FROZEN="$frozen" DEVICE_PEAK="$device_peak" \
 COMMIT="$(git rev-parse --short HEAD 2>/dev/null || echo unknown)" DOCTOR="$(head -20 "$work/doctor.txt")" \
 "$python" - "$out" <<'EOF'
@@ -148,6 +182,7 @@ report = {
     "vision_tower_frozen": env["FROZEN"] == "true",
     "device_peak_bytes": int(env["DEVICE_PEAK"]) or None,
     "serve": json.loads(env["SERVE"]),
+    "ranks": json.loads(env["RANKS"]),
 }
 with open(os.path.join(out, "gpu-check.json"), "w") as f:
     json.dump(report, f, indent=2)
@@ -166,7 +201,16 @@ lines += ["## Training step", "",
           f"- plan (batch 1): {gib(report['plan']['total_bytes'])}, largest micro-batch {report['plan']['max_batch']}",
           f"- device peak (NVML, context included): {gib(report['device_peak_bytes'] or 0)}",
           f"- host peak RSS: {gib(t['peak_bytes'])}", "",
-          "## Serving", "", "```", json.dumps(report["serve"], indent=1)[:3000], "```"]
+          "## Serving", "", "```", json.dumps(report["serve"], indent=1)[:3000], "```", "",
+          "## Data-parallel ranks", ""]
+r = report["ranks"]
+if r["run"]:
+    lines.append(f"2 ranks ({r['backend']}) against one process over the same micro-batches, "
+                 f"steps {r['steps']}: loss max |Δ| {r['loss_max_abs_diff']:.2e}")
+    if r["scaling"]:
+        lines += ["", "```", json.dumps(r["scaling"], indent=1)[:3000], "```"]
+else:
+    lines.append(f"not run: {r['why']}")
 with open(os.path.join(out, "gpu-check.md"), "w") as f:
     f.write("\n".join(lines) + "\n")
 print(os.path.join(out, "gpu-check.md"))

@@ -127,6 +127,7 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
             warmup: args.warmup,
             rounds: args.rounds,
             json: args.json,
+            device: args.device.clone(),
             sets,
         };
         let r = crate::bench_train_ranks::run(&bench, &args.nproc, &dataset, &scratch);

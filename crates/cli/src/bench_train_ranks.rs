@@ -18,6 +18,8 @@ pub struct RanksBench {
     pub warmup: u64,
     pub rounds: usize,
     pub json: bool,
+    /// `--device` of every run: on CUDA each rank takes its own GPU, and only rank layouts run.
+    pub device: String,
     pub sets: Vec<String>,
 }
 
@@ -32,7 +34,7 @@ struct Layout {
     threads: usize,
 }
 
-fn layouts(nproc: &[usize]) -> Vec<Layout> {
+fn layouts(nproc: &[usize], cuda: bool) -> Vec<Layout> {
     let mut out: Vec<Layout> = nproc
         .iter()
         .map(|&n| Layout {
@@ -43,7 +45,8 @@ fn layouts(nproc: &[usize]) -> Vec<Layout> {
         })
         .collect();
     let n = nproc.iter().copied().max().unwrap_or(1);
-    if n > 1 {
+    // the in-process layouts split work over CPU threads
+    if n > 1 && !cuda {
         out.push(Layout {
             label: format!("1 process, optim.data_parallel = {n}"),
             ranks: 0,
@@ -74,8 +77,14 @@ fn free_port() -> Result<u16> {
         .port())
 }
 
-/// Trains `layout` into `out` with `train_args`; the timed steps' `step_ms`.
-fn run_layout(layout: &Layout, train_args: &[String], out: &Path, warmup: u64) -> Result<Vec<f64>> {
+/// Trains `layout` into `out` with `train_args`; the timed steps' `step_ms` and (rank 0's)
+/// `communication_ms`.
+fn run_layout(
+    layout: &Layout,
+    train_args: &[String],
+    out: &Path,
+    warmup: u64,
+) -> Result<(Vec<f64>, Vec<f64>)> {
     let exe = std::env::current_exe().context("the dualcot binary's path")?;
     let mut args = train_args.to_vec();
     args.extend([
@@ -115,9 +124,8 @@ fn run_layout(layout: &Layout, train_args: &[String], out: &Path, warmup: u64) -
         );
     }
     let records = train::metrics::MetricsLog::read(&out.join(train::run::METRICS_FILE))?;
-    Ok(crate::bench_train_settings::per_step(
-        &records, "step_ms", warmup,
-    ))
+    let field = |f| crate::bench_train_settings::per_step(&records, f, warmup);
+    Ok((field("step_ms"), field("communication_ms")))
 }
 
 pub fn run(args: &RanksBench, nproc: &[usize], dataset: &Path, scratch: &Path) -> Result<()> {
@@ -136,6 +144,8 @@ pub fn run(args: &RanksBench, nproc: &[usize], dataset: &Path, scratch: &Path) -
         "--config".into(),
         args.config.display().to_string(),
         "--quiet".into(),
+        "--device".into(),
+        args.device.clone(),
     ];
     let mut sets = args.sets.clone();
     sets.push(format!(
@@ -145,8 +155,9 @@ pub fn run(args: &RanksBench, nproc: &[usize], dataset: &Path, scratch: &Path) -
     for s in sets {
         train_args.extend(["--set".into(), s]);
     }
-    let all = layouts(nproc);
+    let all = layouts(nproc, args.device.starts_with("cuda"));
     let mut times: Vec<Vec<f64>> = vec![Vec::new(); all.len()];
+    let mut comm: Vec<Vec<f64>> = vec![Vec::new(); all.len()];
     for round in 0..args.rounds {
         let mut order: Vec<usize> = (0..all.len()).collect();
         if round % 2 == 1 {
@@ -155,21 +166,25 @@ pub fn run(args: &RanksBench, nproc: &[usize], dataset: &Path, scratch: &Path) -
         for i in order {
             eprintln!("  round {}: {} ...", round + 1, all[i].label);
             let out = scratch.join(format!("ranks-{round}-{i}"));
-            times[i].extend(run_layout(&all[i], &train_args, &out, args.warmup)?);
+            let (step, c) = run_layout(&all[i], &train_args, &out, args.warmup)?;
+            times[i].extend(step);
+            comm[i].extend(c);
         }
     }
     let timings: Vec<Timings> = times.into_iter().map(Timings::from_samples).collect();
+    let comm: Vec<Timings> = comm.into_iter().map(Timings::from_samples).collect();
     let samples_per_s = |t: &Timings| args.batch_size as f64 * 1e3 / t.median_ms;
     let cores = std::thread::available_parallelism().map_or(0, |n| n.get());
     println!(
         "training throughput by process layout: {}, global batch {}, {} timed steps after {} \
-         warm-up per run, {} round(s), dataset {}, CPU, {cores} cores",
+         warm-up per run, {} round(s), dataset {}, device {}, {cores} cores",
         args.config.display(),
         args.batch_size,
         args.steps,
         args.warmup,
         args.rounds,
-        dataset.display()
+        dataset.display(),
+        args.device
     );
     println!(
         "| layout | processes × threads | median ms/step | p10 | p90 | samples/s | vs first |"
@@ -177,16 +192,17 @@ pub fn run(args: &RanksBench, nproc: &[usize], dataset: &Path, scratch: &Path) -
     println!("|---|---|---|---|---|---|---|");
     let base = samples_per_s(&timings[0]);
     let mut rows = Vec::new();
-    for (l, t) in all.iter().zip(&timings) {
+    for ((l, t), c) in all.iter().zip(&timings).zip(&comm) {
         let sps = samples_per_s(t);
         println!(
-            "| {} | {} × {} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2}x |",
+            "| {} | {} × {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.2} | {:.2}x |",
             l.label,
             l.ranks.max(1),
             l.threads * l.data_parallel,
             t.median_ms,
             t.p10_ms,
             t.p90_ms,
+            c.median_ms,
             sps,
             sps / base
         );
@@ -196,6 +212,7 @@ pub fn run(args: &RanksBench, nproc: &[usize], dataset: &Path, scratch: &Path) -
             "data_parallel": l.data_parallel,
             "threads_per_process": l.threads,
             "step": t,
+            "communication": c,
             "samples_per_s": sps,
         }));
     }

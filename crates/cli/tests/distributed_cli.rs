@@ -307,3 +307,90 @@ fn bench_train_times_ranks_next_to_one_process() {
         .iter()
         .all(|r| r["samples_per_s"].as_f64().unwrap() > 0.0));
 }
+
+/// The pids of `parent`'s child processes (from /proc).
+fn children_of(parent: u32) -> Vec<u32> {
+    let Ok(entries) = std::fs::read_dir("/proc") else {
+        return Vec::new();
+    };
+    entries
+        .flatten()
+        .filter_map(|e| {
+            let pid: u32 = e.file_name().to_str()?.parse().ok()?;
+            let stat = std::fs::read_to_string(e.path().join("stat")).ok()?;
+            // "pid (comm) state ppid ...": the comm may hold spaces, so split after its ')'
+            let ppid: u32 = stat
+                .rsplit_once(')')?
+                .1
+                .split_whitespace()
+                .nth(1)?
+                .parse()
+                .ok()?;
+            (ppid == parent).then_some(pid)
+        })
+        .collect()
+}
+
+#[test]
+fn torchrun_restarts_a_killed_job_from_its_newest_checkpoint() {
+    let steps = 300;
+    let every = ["output.checkpoint_every=50"];
+    let reference = tmp("dist-elastic-reference");
+    alone(&reference, steps, &every, false);
+    let run = tmp("dist-elastic");
+    let python =
+        std::env::var("PYTHON_SYS_EXECUTABLE").expect("PYTHON_SYS_EXECUTABLE (./x sets it)");
+    let mut args = train_args(&run, steps, &every);
+    args.push("--resume".into());
+    let torchrun = Command::new(python)
+        .current_dir(repo())
+        .args([
+            "-m",
+            "torch.distributed.run",
+            "--nproc-per-node",
+            "2",
+            "--max-restarts",
+            "1",
+        ])
+        .args(["--monitor-interval", "0.2"])
+        .arg(format!("--master-port={}", free_port()))
+        .arg("--no-python")
+        .arg(env!("CARGO_BIN_EXE_dualcot"))
+        .args(&args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // once the first checkpoint is written and a few steps after it, kill one rank
+    let start = Instant::now();
+    while losses_if_any(&run) < 60 {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "the job made no progress"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let ranks = children_of(torchrun.id());
+    assert_eq!(ranks.len(), 2, "torchrun's two ranks: {ranks:?}");
+    let killed = Command::new("kill")
+        .args(["-9", &ranks[1].to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let out = torchrun.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "the restarted job failed: {err}");
+    // the restart continued from a checkpoint: its steps were logged twice, the last values
+    // equal the uninterrupted run's
+    let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert!(
+        text.lines().count() > steps as usize,
+        "no step was retaken after the restart"
+    );
+    assert_same_run(
+        &reference,
+        &run,
+        steps,
+        "a 2-rank job restarted by torchrun",
+    );
+}

@@ -273,7 +273,8 @@ pub struct OptimSection {
     /// at once by as many copies of the policy on as many threads (one libtorch thread each)
     /// and their gradients added, i.e. gradient accumulation run concurrently
     /// (`crates/train/src/replicas.rs`). Set it to the number of cores; it must divide
-    /// `batch_size`. 1 (the default) trains one copy with libtorch's own threads.
+    /// `batch_size`. 1 (the default) trains one copy with libtorch's own threads. On a GPU the
+    /// micro-batches run one after another (gradient accumulation within the batch).
     #[serde(default = "one_usize")]
     pub data_parallel: usize,
     #[serde(default)]

@@ -39,6 +39,9 @@ pub struct StepReport {
     pub forward_ms: f64,
     pub backward_ms: f64,
     pub optimizer_ms: f64,
+    /// Of `optimizer_ms`, the collectives with the other ranks (losses, gradients, norm,
+    /// updated weights); 0 in one process. They run after the backward, not during it.
+    pub communication_ms: f64,
 }
 
 /// What computes a step: the policy being trained, the frozen aux LM (when the linguistic
@@ -129,7 +132,9 @@ pub fn train_step(
             r.add_gradients_to_main()?;
         }
     }
+    let mut communication = std::time::Duration::ZERO;
     if let Some(r) = ranks {
+        let start = std::time::Instant::now();
         // the step's losses over every rank's micro-batches, and whether all were finite
         let local = [
             if finite { 1.0 } else { 0.0 },
@@ -143,11 +148,14 @@ pub fn train_step(
         (loss, action) = (all[1], all[2]);
         visual = visual.map(|_| all[3]);
         linguistic = linguistic.map(|_| all[4]);
+        communication += start.elapsed();
     }
     let grad_norm = match models.ranks {
         _ if !finite => f64::NAN,
         None => opt.clip_grad_norm(cfg.max_grad_norm)?,
-        Some((r, trainable)) => reduce_and_clip(r, trainable, opt, cfg.max_grad_norm)?,
+        Some((r, trainable)) => {
+            reduce_and_clip(r, trainable, opt, cfg.max_grad_norm, &mut communication)?
+        }
     };
     let skipped = !finite || !grad_norm.is_finite();
     let lr_factor = schedule.factor(opt.step);
@@ -156,7 +164,9 @@ pub fn train_step(
     } else {
         opt.step(lr_factor)?;
         if let Some((r, trainable)) = models.ranks {
+            let start = std::time::Instant::now();
             r.share_updated(trainable)?;
+            communication += start.elapsed();
         }
     }
     if let Some(r) = replicas {
@@ -181,29 +191,40 @@ pub fn train_step(
         forward_ms,
         backward_ms,
         optimizer_ms,
+        communication_ms: communication.as_secs_f64() * 1e3,
     })
 }
 
 /// The gradients summed over the ranks (every rank's, or under ZeRO-1 each owner's), then
-/// clipped to `max` by their global norm, which it returns.
+/// clipped to `max` by their global norm, which it returns; the collectives' time is added to
+/// `communication`.
 fn reduce_and_clip(
     ranks: &Ranks,
     trainable: &[(String, Tensor)],
     opt: &mut AdamW,
     max: Option<f64>,
+    communication: &mut std::time::Duration,
 ) -> Result<f64> {
     if !ranks.zero() {
         // the optimizer holds every parameter: its gradients (f32 sums where it keeps them)
-        ranks.reduce_gradients(&opt.gradients()?)?;
+        let grads = opt.gradients()?;
+        let start = std::time::Instant::now();
+        ranks.reduce_gradients(&grads)?;
+        *communication += start.elapsed();
         return opt.clip_grad_norm(max);
     }
     let grads = trainable
         .iter()
         .map(|(name, t)| Ok((name.clone(), crate::optim::defined_grad(t)?)))
         .collect::<Result<Vec<_>>>()?;
+    let start = std::time::Instant::now();
     ranks.reduce_gradients(&grads)?;
+    *communication += start.elapsed();
     // this rank's optimizer holds the parameters it owns: their squares summed over the ranks
-    let sq = ranks.sum(&[opt.grad_sq_sum()?])?[0];
+    let local = opt.grad_sq_sum()?;
+    let start = std::time::Instant::now();
+    let sq = ranks.sum(&[local])?[0];
+    *communication += start.elapsed();
     let norm = sq.sqrt();
     opt.clip_to(norm, max)?;
     Ok(norm)

@@ -150,7 +150,8 @@ impl Trainer {
     }
 
     /// Starts `data_parallel - 1` replicas of the policy on other CPU threads, copied from its
-    /// current weights (so after a resume); none for 0 or 1.
+    /// current weights (so after a resume); none for 0 or 1, and none on a GPU, which computes
+    /// the `data_parallel` micro-batches of a batch one after another.
     pub fn spawn_replicas(
         &mut self,
         data_parallel: usize,
@@ -159,12 +160,8 @@ impl Trainer {
     ) -> Result<()> {
         self.replicas = match data_parallel {
             0 | 1 => None,
-            _ if device != Device::Cpu => {
-                return Err(TrainError::input(format!(
-                    "optim.data_parallel = {data_parallel} splits batches over CPU threads; on \
-                     {device:?} use 1"
-                )))
-            }
+            // one GPU computes the micro-batches one after another: gradient accumulation
+            _ if device != Device::Cpu => None,
             n => Some(Replicas::spawn(
                 n - 1,
                 &self.policy,
