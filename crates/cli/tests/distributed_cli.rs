@@ -394,3 +394,44 @@ fn torchrun_restarts_a_killed_job_from_its_newest_checkpoint() {
         "a 2-rank job restarted by torchrun",
     );
 }
+
+#[test]
+fn a_stopped_rank_times_the_others_out_naming_it() {
+    let out = tmp("dist-stopped");
+    let timeout = ["optim.dist_timeout_s=5"];
+    let mut children = spawn_ranks(&out, 100_000, [&timeout, &timeout]);
+    let start = Instant::now();
+    while losses_if_any(&out) < 2 {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no steps were logged"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // a hang, not an exit: the process stays, its sockets stay open
+    let pid = children[1].id().to_string();
+    assert!(Command::new("kill")
+        .args(["-STOP", &pid])
+        .status()
+        .unwrap()
+        .success());
+    let stopped = Instant::now();
+    let mut survivor = children.remove(0);
+    let status = loop {
+        if let Some(s) = survivor.try_wait().unwrap() {
+            break s;
+        }
+        assert!(
+            stopped.elapsed() < Duration::from_secs(30),
+            "rank 0 still running 30 s after rank 1 stopped (timeout 5 s)"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let waited = stopped.elapsed();
+    let _ = children[0].kill();
+    let _ = children[0].wait();
+    let err = String::from_utf8_lossy(&survivor.wait_with_output().unwrap().stderr).to_string();
+    assert!(!status.success(), "rank 0 exited 0");
+    assert!(err.contains("rank 1 stopped responding"), "{err}");
+    println!("rank 0 stopped {waited:?} after rank 1 hung: {err}");
+}
