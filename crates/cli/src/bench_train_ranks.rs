@@ -187,9 +187,9 @@ pub fn run(args: &RanksBench, nproc: &[usize], dataset: &Path, scratch: &Path) -
         args.device
     );
     println!(
-        "| layout | processes × threads | median ms/step | p10 | p90 | samples/s | vs first |"
+        "| layout | processes × threads | median ms/step | p10 | p90 | collectives ms/step | samples/s | vs first |"
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|");
     let base = samples_per_s(&timings[0]);
     let mut rows = Vec::new();
     for ((l, t), c) in all.iter().zip(&timings).zip(&comm) {
