@@ -189,10 +189,17 @@ int dc_reduce_scatter(void* group, at::Tensor* output, at::Tensor* const* inputs
   });
 }
 
-int dc_barrier(void* group, char* err, size_t err_len) {
+// `cuda_device` >= 0: the GPU an NCCL barrier runs on (NCCL would otherwise guess it from the
+// rank); -1 for Gloo.
+int dc_barrier(void* group, int cuda_device, char* err, size_t err_len) {
   return dc_guard(err, err_len, [&] {
     auto g = static_cast<dc_group*>(group);
-    wait(g->backend->barrier(c10d::BarrierOptions()));
+    c10d::BarrierOptions o;
+    if (cuda_device >= 0) {
+      o.device = at::Device(at::kCUDA, static_cast<c10::DeviceIndex>(cuda_device));
+      o.device_ids = {cuda_device};
+    }
+    wait(g->backend->barrier(o));
   });
 }
 

@@ -93,7 +93,12 @@ extern "C" {
         err: *mut c_char,
         err_len: usize,
     ) -> i32;
-    pub fn dc_barrier(group: *mut c_void, err: *mut c_char, err_len: usize) -> i32;
+    pub fn dc_barrier(
+        group: *mut c_void,
+        cuda_device: i32,
+        err: *mut c_char,
+        err_len: usize,
+    ) -> i32;
 }
 
 /// Room for a C++ exception's message.

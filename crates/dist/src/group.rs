@@ -414,7 +414,13 @@ impl ProcessGroup {
     }
 
     pub fn barrier(&self) -> Result<()> {
-        self.call("barrier", |e, n| unsafe { ffi::dc_barrier(self.raw, e, n) })
+        let cuda = match self.device {
+            tch::Device::Cuda(i) => i as i32,
+            _ => -1,
+        };
+        self.call("barrier", |e, n| unsafe {
+            ffi::dc_barrier(self.raw, cuda, e, n)
+        })
     }
 
     /// Every rank's `value`, in rank order (an all-gather of one i64 per rank).

@@ -1,7 +1,7 @@
 //! Which rank this process is, read from its launcher's environment: torchrun's contract
 //! (`RANK`, `WORLD_SIZE`, `LOCAL_RANK`, `LOCAL_WORLD_SIZE`, `MASTER_ADDR`, `MASTER_PORT`,
 //! `TORCHELASTIC_USE_AGENT_STORE`, `TORCHELASTIC_RESTART_COUNT`) or SLURM's (`SLURM_PROCID`,
-//! `SLURM_NTASKS`, `SLURM_LOCALID`, `SLURM_NTASKS_PER_NODE`, with `MASTER_ADDR` and
+//! `SLURM_NTASKS`, `SLURM_LOCALID`, `SLURM_NTASKS_PER_NODE` or `SLURM_TASKS_PER_NODE`, with `MASTER_ADDR` and
 //! `MASTER_PORT` set by the job script). Neither present: a single process.
 
 use crate::error::{DistError, Result};
@@ -90,8 +90,15 @@ fn slurm(var: &impl Fn(&str) -> Option<String>) -> Result<Launch> {
         rank: parse(var, "SLURM_PROCID")?,
         world: parse(var, "SLURM_NTASKS")?,
         local_rank: parse(var, "SLURM_LOCALID")?,
-        // "4" or "4(x2)": tasks on each node
-        local_world: tasks_per_node(&required(var, "SLURM_NTASKS_PER_NODE")?)?,
+        // "4" or "4(x2)": tasks on each node (srun always sets the second; sbatch
+        // --ntasks-per-node the first)
+        local_world: match var("SLURM_NTASKS_PER_NODE") {
+            Some(v) => tasks_per_node("SLURM_NTASKS_PER_NODE", &v)?,
+            None => tasks_per_node(
+                "SLURM_TASKS_PER_NODE",
+                &required(var, "SLURM_TASKS_PER_NODE")?,
+            )?,
+        },
         master_addr: need("MASTER_ADDR")?,
         master_port: master_port.parse().map_err(|_| {
             DistError::Launch(format!(
@@ -104,11 +111,11 @@ fn slurm(var: &impl Fn(&str) -> Option<String>) -> Result<Launch> {
     check(launch)
 }
 
-fn tasks_per_node(v: &str) -> Result<usize> {
+fn tasks_per_node(name: &str, v: &str) -> Result<usize> {
     let head = v.split(['(', ',']).next().unwrap_or(v);
     head.trim().parse().map_err(|_| {
         DistError::Launch(format!(
-            "SLURM_NTASKS_PER_NODE = {v:?}: expected a count such as 4 or 4(x2)"
+            "{name} = {v:?}: expected a count such as 4 or 4(x2)"
         ))
     })
 }
@@ -209,7 +216,7 @@ mod tests {
             ("SLURM_PROCID", "3"),
             ("SLURM_NTASKS", "8"),
             ("SLURM_LOCALID", "3"),
-            ("SLURM_NTASKS_PER_NODE", "4(x2)"),
+            ("SLURM_TASKS_PER_NODE", "4(x2)"),
         ];
         let e = Launch::from_vars(vars(&base)).unwrap_err().to_string();
         assert!(

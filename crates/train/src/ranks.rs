@@ -161,7 +161,8 @@ impl Ranks {
             .collect()
     }
 
-    /// ZeRO-1: the owners' f32 tensors gathered onto rank 0, one parameter at a time.
+    /// ZeRO-1: the owners' f32 tensors gathered onto rank 0's host memory, one parameter at a
+    /// time (the full optimizer state would not fit beside the model on one GPU).
     /// `names` lists every parameter (all ranks the same); `local(name)` is this rank's tensor
     /// for a parameter it owns, `like(name)` its shape for one it does not. Rank 0 gets every
     /// tensor by name, the other ranks an empty map.
@@ -192,7 +193,7 @@ impl Ranks {
             g.broadcast(std::slice::from_ref(&buf), owner)
                 .map_err(|e| self.explain(e))?;
             if self.rank() == 0 {
-                out.insert(name.clone(), buf);
+                out.insert(name.clone(), buf.f_to_device(tch::Device::Cpu)?);
             }
         }
         Ok(out)

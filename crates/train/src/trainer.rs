@@ -292,6 +292,9 @@ impl Trainer {
                 "budget_total_steps": budget_total,
                 "ema_updates": self.ema.as_ref().map_or(0, |e| e.updates),
                 "precision": self.precision.name(),
+                // what wrote it; a checkpoint resumes with any world size and either stage
+                "world_size": self.ranks.as_ref().map_or(1, Ranks::world),
+                "zero": self.ranks.as_ref().is_some_and(Ranks::zero),
             }),
         }
     }

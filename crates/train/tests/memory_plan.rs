@@ -6,11 +6,17 @@ use std::path::{Path, PathBuf};
 use train::config::TrainConfig;
 use train::memory_plan::{plan, resolve, FrameSource, MemoryPlan};
 
+/// A DA3-Large config.json, written once for all the tests (in parallel threads, each
+/// rewriting it could be read half-written by another).
 fn da3_large_config() -> PathBuf {
-    let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("da3-large-config");
-    std::fs::create_dir_all(&dir).unwrap();
-    std::fs::write(dir.join("config.json"), r#"{"model_name": "da3-large"}"#).unwrap();
-    dir
+    static DIR: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("da3-large-config");
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("config.json"), r#"{"model_name": "da3-large"}"#).unwrap();
+        dir
+    })
+    .clone()
 }
 
 fn paper_plan(name: &str, sets: &[&str]) -> MemoryPlan {
