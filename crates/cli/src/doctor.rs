@@ -36,6 +36,10 @@ struct Report {
     cudnn: Option<String>,
     cudnn_available: bool,
     nccl: Option<String>,
+    /// The c10d backends this build has for `torchrun` / `srun` ranks.
+    process_groups: Vec<&'static str>,
+    /// This process's rank from its launcher's environment, or why none could be read.
+    launch: String,
     intra_op_threads: i32,
 }
 
@@ -89,6 +93,25 @@ fn collect() -> Report {
         nccl: loaded_library("libnccl.so")
             .and_then(|lib| int_out(&lib, "ncclGetVersion"))
             .map(nccl_version),
+        process_groups: if dist::nccl_built() {
+            vec!["gloo", "nccl"]
+        } else {
+            vec!["gloo"]
+        },
+        launch: match dist::Launch::from_env() {
+            Ok(None) => "a single process (no torchrun / SLURM environment)".into(),
+            Ok(Some(l)) => format!(
+                "rank {} of {} ({:?}), local rank {} of {}, store {}:{}",
+                l.rank,
+                l.world,
+                l.launcher,
+                l.local_rank,
+                l.local_world,
+                l.master_addr,
+                l.master_port
+            ),
+            Err(e) => format!("unreadable: {e}"),
+        },
         intra_op_threads: tch::get_num_threads(),
     }
 }
@@ -158,6 +181,8 @@ fn print_text(r: &Report) {
         if r.cudnn_available { " (usable)" } else { "" }
     );
     println!("NCCL             {}", or_none(&r.nccl, "not loaded"));
+    println!("process groups   {}", r.process_groups.join(", "));
+    println!("launched as      {}", r.launch);
     println!("intra-op threads {}", r.intra_op_threads);
 }
 
