@@ -196,10 +196,13 @@ impl Trainer {
         self.steps += 1;
         if report.skipped {
             self.nan_steps += 1;
-            eprintln!(
-                "step {}: non-finite loss or gradient, step skipped ({} so far)",
-                report.step, self.nan_steps
-            );
+            // every rank skips the step; rank 0 says so
+            if self.ranks.as_ref().is_none_or(|r| r.rank() == 0) {
+                eprintln!(
+                    "step {}: non-finite loss or gradient, step skipped ({} so far)",
+                    report.step, self.nan_steps
+                );
+            }
             if self.nan_steps > self.max_nan_steps {
                 return Err(TrainError::input(format!(
                     "aborting: {} steps had NaN/Inf losses (limit {})",
