@@ -59,14 +59,24 @@ python_with_torch() {
   echo "$venv/bin/python"
 }
 
-# Video decoding/encoding (the data crate) runs the FFmpeg command-line tools.
+# Video: the data crate decodes in process through FFmpeg's libraries (ffmpeg-next, whose
+# bindings are generated with libclang at build time) and encodes with the FFmpeg command-line
+# tools.
+ffmpeg_ready() {
+  command -v ffmpeg >/dev/null && command -v ffprobe >/dev/null &&
+    pkg-config --exists libavformat libavcodec libavutil libswscale 2>/dev/null &&
+    compgen -G "/usr/lib/llvm-*/lib/libclang*.so*" >/dev/null
+}
+
 ensure_ffmpeg() {
-  command -v ffmpeg >/dev/null && command -v ffprobe >/dev/null && return
+  ffmpeg_ready && return
+  local pkgs=(ffmpeg pkg-config libavformat-dev libavcodec-dev libavutil-dev libswscale-dev clang libclang-dev)
   if [[ $(id -u) == 0 ]] && command -v apt-get >/dev/null; then
-    echo "x: installing ffmpeg (apt)" >&2
-    (apt-get install -y -q ffmpeg >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q ffmpeg >/dev/null; }) >&2
+    echo "x: installing FFmpeg, its development libraries and clang (apt: ${pkgs[*]})" >&2
+    (apt-get install -y -q --no-install-recommends "${pkgs[@]}" >/dev/null 2>&1 ||
+      { apt-get update -q >/dev/null && apt-get install -y -q --no-install-recommends "${pkgs[@]}" >/dev/null; }) >&2
   else
-    echo "x: ffmpeg/ffprobe not found; install FFmpeg (e.g. sudo apt-get install ffmpeg) for video datasets" >&2
+    echo "x: FFmpeg's tools and development libraries or libclang are missing; install them (e.g. sudo apt-get install ${pkgs[*]})" >&2
   fi
 }
 

@@ -16,8 +16,9 @@ pub enum Which {
     /// Table 3: non-CoT, AR-CoT and parallel CoT inference, VLM / action head / total, with
     /// PyTorch eager on the same shapes (`--reference`).
     Latency(crate::bench_latency::Args),
-    /// Video decode speed and loader throughput on a synthetic two-camera dataset.
-    Loader(LoaderArgs),
+    /// Shuffled samples/s of the data loader by camera storage (PNG, AV1, H.264) and threads,
+    /// with stock LeRobot's loader on the same datasets (`--reference lerobot`).
+    Loader(crate::bench_loader::LoaderArgs),
     /// Policy server under N concurrent loopback clients, with and without batching.
     Serve(crate::bench_serve::ServeBenchArgs),
     /// The Depth Anything 3 encoder forward, against the depth-anything-3 package.
@@ -27,21 +28,6 @@ pub enum Which {
     Train(crate::bench_train::TrainBenchArgs),
     /// The policy's training forward and gradients on a device against the CPU (f32, bf16).
     DeviceParity(crate::bench_device::DeviceParityArgs),
-}
-
-#[derive(clap::Args)]
-pub struct LoaderArgs {
-    #[arg(long, default_value_t = 224)]
-    size: u32,
-    #[arg(long, default_value_t = 8)]
-    episodes: usize,
-    #[arg(long, default_value_t = 50)]
-    frames: usize,
-    #[arg(long, default_value_t = 8)]
-    batch_size: usize,
-    /// Worker threads of the threaded run (the baseline decodes on one thread).
-    #[arg(long, default_value_t = 2)]
-    workers: usize,
 }
 
 /// How timings are taken.
@@ -83,7 +69,7 @@ pub fn run(which: Which) -> Result<()> {
     match which {
         Which::Vlm(args) => vlm(&args),
         Which::Latency(args) => crate::bench_latency::run(&args),
-        Which::Loader(args) => loader_throughput(&args),
+        Which::Loader(args) => crate::bench_loader::run(&args),
         Which::Serve(args) => crate::bench_serve::run(&args),
         Which::Da3(args) => crate::bench_da3::run(&args),
         Which::Train(args) => crate::bench_train::run(&args),
@@ -161,80 +147,4 @@ fn reference_timing(python: &PathBuf, args: &VlmArgs) -> Result<serde_json::Valu
             &args.timing.threads.to_string(),
         ]);
     crate::bench_reference::reference_json(python, &mut cmd)
-}
-
-/// Decoded frames per second of one video file, and samples per second of the loader with one
-/// thread vs `workers` threads, on synthetic two-camera datasets written for the run: cameras
-/// as AV1 video, then as PNG in parquet.
-fn loader_throughput(args: &LoaderArgs) -> Result<()> {
-    use data::dataset::LeRobotDataset;
-    use data::loader::{for_each_batch, LoaderConfig};
-    use data::sample::{SampleReader, SampleSchema};
-    use std::time::Instant;
-    for (label, video) in [
-        ("AV1 video", Some(data::video::EncodeOptions::default())),
-        ("PNG in parquet", None),
-    ] {
-        let root =
-            std::env::temp_dir().join(format!("dualcot-bench-loader-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&root);
-        let is_video = video.is_some();
-        let start = Instant::now();
-        data::synthetic::write(&root, args.episodes, args.frames, args.size, video)?;
-        println!(
-            "{label}: wrote {} episodes x {} frames, two {}x{} cameras, in {:.1} s",
-            args.episodes,
-            args.frames,
-            args.size,
-            args.size,
-            start.elapsed().as_secs_f64()
-        );
-        if is_video {
-            let first = root.join(format!(
-                "videos/{}/chunk-000/file-000.mp4",
-                data::synthetic::CAMERAS[0]
-            ));
-            let start = Instant::now();
-            let frames = data::video::decode_all(&first)?;
-            let fps = frames.len() as f64 / start.elapsed().as_secs_f64();
-            println!(
-                "  sequential decode: {} frames of one file at {fps:.0} frames/s",
-                frames.len()
-            );
-        }
-        let ds = LeRobotDataset::open(&root)?;
-        let schema = SampleSchema {
-            cameras: data::synthetic::CAMERAS
-                .iter()
-                .map(|c| (*c).to_owned())
-                .collect(),
-            horizon: 8,
-            ..Default::default()
-        };
-        let reader = SampleReader::new(&ds, schema)?;
-        let mut rates = Vec::new();
-        for workers in [0, args.workers] {
-            let cfg = LoaderConfig {
-                batch_size: args.batch_size,
-                workers,
-                seed: 1,
-                ..Default::default()
-            };
-            let start = Instant::now();
-            let mut samples = 0;
-            for_each_batch(&reader, &cfg, 0, |_, batch| {
-                samples += batch.len();
-                Ok(())
-            })?;
-            let rate = samples as f64 / start.elapsed().as_secs_f64();
-            println!(
-                "  loader, {} thread(s): {samples} shuffled samples at {rate:.1} samples/s",
-                workers.max(1)
-            );
-            rates.push(rate);
-        }
-        println!("  threaded / single-threaded = {:.2}x", rates[1] / rates[0]);
-        let _ = std::fs::remove_dir_all(&root);
-    }
-    Ok(())
 }

@@ -8,6 +8,7 @@ mod bench;
 mod bench_da3;
 mod bench_device;
 mod bench_latency;
+mod bench_loader;
 mod bench_reference;
 mod bench_serve;
 mod bench_train;

@@ -13,11 +13,9 @@ use std::path::{Path, PathBuf};
 /// Video frames must lie within this distance of the requested timestamp (LeRobot's default).
 pub const TIMESTAMP_TOLERANCE_S: f64 = 1e-4;
 
-/// Requested frames of one file further apart than this are decoded by separate ffmpeg runs.
+/// Requested frames of one file further apart than this are decoded by separate runs (a seek
+/// each) rather than by decoding everything between them.
 const SEPARATE_RUN_GAP_S: f64 = 1.0;
-
-/// ffmpeg processes decoding at once for one batch.
-const PARALLEL_DECODES: usize = 4;
 
 /// Where one frame lives and what it is.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -282,9 +280,9 @@ impl LeRobotDataset {
             let (path, ts) = self.video_location(key, i)?;
             by_file.entry(path).or_default().push((slot, ts));
         }
-        // Within a file, frames far apart are decoded by separate short ffmpeg runs (seek +
-        // a few frames) rather than one run over everything between them: shuffled batches
-        // touch a few frames spread over a whole file. The runs go in parallel.
+        // Within a file, frames far apart are separate runs (seek + a few frames) rather than
+        // one decode over everything between them: shuffled batches touch a few frames spread
+        // over a whole file.
         let mut runs: Vec<(PathBuf, Vec<(usize, f64)>)> = Vec::new();
         for (path, mut wanted) in by_file {
             wanted.sort_by(|a, b| a.1.total_cmp(&b.1));
@@ -300,32 +298,15 @@ impl LeRobotDataset {
             }
             runs.push((path, run));
         }
-        let decoded: Vec<Result<Vec<RgbImage>>> = std::thread::scope(|scope| {
-            let handles: Vec<_> = runs
-                .chunks(runs.len().div_ceil(PARALLEL_DECODES).max(1))
-                .map(|group| {
-                    scope.spawn(move || {
-                        group
-                            .iter()
-                            .map(|(path, run)| {
-                                let times: Vec<f64> = run.iter().map(|w| w.1).collect();
-                                video::decode_at(path, &times, TIMESTAMP_TOLERANCE_S)
-                            })
-                            .collect::<Vec<_>>()
-                    })
-                })
-                .collect();
-            handles
-                .into_iter()
-                .flat_map(|h| {
-                    h.join().unwrap_or_else(|_| {
-                        vec![Err(
-                            self.err(format!("camera `{key}`: a decoding thread failed"))
-                        )]
-                    })
-                })
-                .collect()
-        });
+        // in process, on this thread: the loader's workers are the parallelism, and each run
+        // takes a pooled reader that usually stands just before it (`video::frames_at`)
+        let decoded: Vec<Result<Vec<RgbImage>>> = runs
+            .iter()
+            .map(|(path, run)| {
+                let times: Vec<f64> = run.iter().map(|w| w.1).collect();
+                video::frames_at(path, &times, TIMESTAMP_TOLERANCE_S)
+            })
+            .collect();
         let mut out: Vec<Option<RgbImage>> = vec![None; indices.len()];
         for ((_, run), frames) in runs.iter().zip(decoded) {
             for (&(slot, _), img) in run.iter().zip(frames?) {

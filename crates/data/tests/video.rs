@@ -482,3 +482,109 @@ fn decode_speed_224_av1() {
         at_s
     );
 }
+
+// ---- in-process decoding (data::video::VideoReader / frames_at) against the CLI ----
+
+use data::video::{frames_at, VideoReader};
+
+/// A GOP-2, crf-30 file of 40 frames at 10 fps in `codec`, as LeRobot writes them.
+fn lerobot_like(dir: &TempDir, codec: Codec, size: u32) -> PathBuf {
+    let path = dir.path(&format!("{codec:?}-{size}.mp4"));
+    let opts = EncodeOptions {
+        codec,
+        fps: 10.0,
+        ..Default::default()
+    };
+    encode(&path, &synthetic_frames(40, size, size, 3), &opts).unwrap();
+    path
+}
+
+fn assert_same_frames(a: &[RgbImage], b: &[RgbImage], what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: frame count");
+    for (i, (x, y)) in a.iter().zip(b).enumerate() {
+        assert_eq!(x.dimensions(), y.dimensions(), "{what}: frame {i} size");
+        let diff = x
+            .as_raw()
+            .iter()
+            .zip(y.as_raw())
+            .map(|(p, q)| p.abs_diff(*q))
+            .max()
+            .unwrap_or(0);
+        assert_eq!(diff, 0, "{what}: frame {i} max |Δ| = {diff}");
+    }
+}
+
+#[test]
+fn in_process_frames_equal_the_cli_for_av1_and_h264() {
+    if skip() {
+        return;
+    }
+    let dir = TempDir::new("inproc");
+    for codec in [Codec::Av1, Codec::H264] {
+        for size in [64, 256] {
+            let path = lerobot_like(&dir, codec, size);
+            // first frame, last frame, a seek across GOP boundaries, repeats out of order, a
+            // time between frames within the tolerance
+            let sets: [&[f64]; 5] = [
+                &[0.0],
+                &[3.9],
+                &[2.0, 2.1, 3.3],
+                &[1.5, 0.2, 1.5, 0.9],
+                &[1.00005, 2.99996],
+            ];
+            for ts in sets {
+                let ours = frames_at(&path, ts, TOL).unwrap();
+                let cli = decode_at(&path, ts, TOL).unwrap();
+                assert_same_frames(&ours, &cli, &format!("{codec:?} {size}px {ts:?}"));
+            }
+            // one reader walking forward (no seeks), then back
+            let mut r = VideoReader::open(&path).unwrap();
+            for k in 0..10 {
+                let ts = [k as f64 * 0.4, k as f64 * 0.4 + 0.1];
+                let got = r.frames_at(&ts, TOL).unwrap();
+                assert_same_frames(&got, &decode_at(&path, &ts, TOL).unwrap(), "forward");
+            }
+            let back = [0.3];
+            let got = r.frames_at(&back, TOL).unwrap();
+            assert_same_frames(&got, &decode_at(&path, &back, TOL).unwrap(), "back");
+        }
+    }
+}
+
+#[test]
+fn in_process_errors_name_the_file_and_the_timestamp() {
+    if skip() {
+        return;
+    }
+    let dir = TempDir::new("inproc-errors");
+    let path = lerobot_like(&dir, Codec::Av1, 64);
+    let text = |r: data::Result<Vec<RgbImage>>| r.err().map(|e| e.to_string()).unwrap_or_default();
+    let name = path.display().to_string();
+    let e = text(frames_at(&path, &[1.05], TOL));
+    assert!(
+        e.contains(&name) && e.contains("no frame within tolerance_s 0.0001 of timestamp 1.05 s"),
+        "{e}"
+    );
+    let e = text(frames_at(&path, &[10.0], TOL));
+    assert!(
+        e.contains("timestamp 10 s is past the end of the video: its last frame is at 3.9 s"),
+        "{e}"
+    );
+    let missing = dir.path("missing.mp4");
+    let e = text(frames_at(&missing, &[0.0], TOL));
+    assert!(e.contains("missing.mp4"), "{e}");
+    // truncated to a third: the late frames are gone, and that is an error, not a panic
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = dir.path("truncated.mp4");
+    std::fs::write(&cut, &bytes[..bytes.len() / 3]).unwrap();
+    let e = text(frames_at(&cut, &[3.5], TOL));
+    assert!(e.contains("truncated.mp4"), "{e}");
+    // not a video at all
+    let junk = dir.path("junk.mp4");
+    std::fs::write(&junk, vec![0x5a; 4096]).unwrap();
+    let e = text(frames_at(&junk, &[0.0], TOL));
+    assert!(
+        e.contains("junk.mp4") && e.contains("cannot open as a video"),
+        "{e}"
+    );
+}

@@ -12,7 +12,7 @@ use std::path::Path;
 
 /// How far before the earliest wanted timestamp decoding starts (seconds).
 const SEEK_MARGIN_S: f64 = 0.1;
-fn check_timestamps(path: &Path, timestamps: &[f64], tolerance_s: f64) -> Result<()> {
+pub(super) fn check_timestamps(path: &Path, timestamps: &[f64], tolerance_s: f64) -> Result<()> {
     if !(tolerance_s.is_finite() && tolerance_s >= 0.0) {
         return Err(DataError::input(format!(
             "{}: tolerance_s must be finite and >= 0, got {tolerance_s}",

@@ -49,6 +49,7 @@ mod decode;
 mod encode;
 mod frames_at;
 mod probe;
+mod reader;
 mod showinfo;
 mod tools;
 
@@ -56,4 +57,5 @@ pub use decode::decode_all;
 pub use encode::{encode, Codec, EncodeOptions};
 pub use frames_at::decode_at;
 pub use probe::{probe, VideoInfo};
+pub use reader::{frames_at, VideoReader};
 pub use tools::ffmpeg_available;

@@ -1,0 +1,64 @@
+//! `dualcot bench loader` end to end on tiny datasets: every storage × thread count gives a row
+//! of the documented JSON, and a bad storage name is an error naming it.
+
+mod common;
+
+#[test]
+fn bench_loader_reports_every_storage_and_thread_count() {
+    let out = common::dualcot()
+        .args([
+            "bench",
+            "loader",
+            "--episodes",
+            "2",
+            "--frames",
+            "40",
+            "--size",
+            "64",
+        ])
+        .args([
+            "--batch-size",
+            "8",
+            "--batches",
+            "3",
+            "--storage",
+            "png,av1,h264",
+        ])
+        .args(["--threads", "1,2", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let last: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+    let rows = last["rows"].as_array().unwrap();
+    let keys: Vec<(String, u64)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r["storage"].as_str().unwrap().to_string(),
+                r["threads"].as_u64().unwrap(),
+            )
+        })
+        .collect();
+    let want: Vec<(String, u64)> = ["png", "av1", "h264"]
+        .iter()
+        .flat_map(|s| [(s.to_string(), 1), (s.to_string(), 2)])
+        .collect();
+    assert_eq!(keys, want);
+    for r in rows {
+        assert!(r["samples_per_s"].as_f64().unwrap() > 0.0, "{r}");
+        assert!(r["p90_batch_ms"].as_f64().unwrap() > 0.0, "{r}");
+    }
+    assert!(last["reference"].is_null(), "no reference asked for");
+
+    let bad = common::dualcot()
+        .args(["bench", "loader", "--storage", "webp"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--storage webp: png, av1 or h264"));
+}
