@@ -141,7 +141,7 @@ fn lerobot_reference(
         .rev()
         .find(|l| l.starts_with('{'))
         .unwrap_or("");
-    Ok(serde_json::from_str(last).context("LeRobot's loader printed no JSON")?)
+    serde_json::from_str(last).context("LeRobot's loader printed no JSON")
 }
 
 pub fn run(args: &LoaderArgs) -> Result<()> {

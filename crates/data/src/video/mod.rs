@@ -1,11 +1,15 @@
-//! mp4 video for LeRobot datasets through the FFmpeg command-line tools.
+//! mp4 video for LeRobot datasets.
 //!
-//! We drive the `ffmpeg` / `ffprobe` executables with [`std::process::Command`] instead of
-//! linking FFmpeg: no native build dependency, and whatever codecs the installed FFmpeg has
-//! (Debian 12: libsvtav1, libaom-av1, libx264 encoders; libdav1d, h264 decoders) are usable.
-//! Set `DUALCOT_FFMPEG` / `DUALCOT_FFPROBE` to use executables other than the ones on `PATH`.
+//! **Reading** — what the loader does — is in process ([`reader`]: FFmpeg's libraries through
+//! `ffmpeg-next`, decoders kept open per file and pooled, RGB24 by swscale exactly as the
+//! `ffmpeg` command line converts). **Writing** ([`encode`]: `sim record`, the dataset writer),
+//! probing and the command-line decode below stay on the `ffmpeg` / `ffprobe` executables
+//! ([`std::process::Command`]; `DUALCOT_FFMPEG` / `DUALCOT_FFPROBE` name others than those on
+//! `PATH`): encoding needs whatever encoders the installed FFmpeg has (Debian 12: libsvtav1,
+//! libaom-av1, libx264), and the command-line decode is the reference the in-process one is
+//! tested against, frame for frame.
 //!
-//! # Frame-accurate decoding
+//! # Frame-accurate decoding (the command-line path)
 //!
 //! A LeRobot frame at dataset timestamp `ts` is the decoded frame whose presentation time (pts)
 //! is closest to `ts`, and it must lie within `tolerance_s` of it (LeRobot: `1e-4`). Decoding
@@ -41,9 +45,10 @@
 //!
 //! # Modules, one job each
 //!
-//! `tools` runs the FFmpeg executables; `probe` reads a file's properties; `encode` writes
-//! frames to an mp4; `showinfo` reads the decoder's per-frame times; `decode` is one decode run
-//! (and whole-file decoding); `frames_at` finds the frames at dataset timestamps.
+//! `reader` decodes in process (what datasets use); `tools` runs the FFmpeg executables;
+//! `probe` reads a file's properties; `encode` writes frames to an mp4; `showinfo` reads the
+//! decoder's per-frame times; `decode` is one command-line decode run (and whole-file
+//! decoding); `frames_at` finds the frames at dataset timestamps with it.
 
 mod decode;
 mod encode;

@@ -130,7 +130,7 @@ impl VideoReader {
                     let s = match slot {
                         Some(s) => s,
                         None => {
-                            kept.push(this.to_rgb(frame, t)?);
+                            kept.push(this.convert_to_rgb(frame, t)?);
                             slot = Some(kept.len() - 1);
                             kept.len() - 1
                         }
@@ -241,7 +241,7 @@ impl VideoReader {
     }
 
     /// `frame` as RGB24, converted as `ffmpeg -pix_fmt rgb24` converts (bicubic swscale).
-    fn to_rgb(&mut self, frame: &ff::frame::Video, t: f64) -> Result<RgbImage> {
+    fn convert_to_rgb(&mut self, frame: &ff::frame::Video, t: f64) -> Result<RgbImage> {
         let (fmt, w, h) = (frame.format(), frame.width(), frame.height());
         if !matches!(&self.scaler, Some((f, sw, sh, _)) if *f == fmt && *sw == w && *sh == h) {
             let ctx = ff::software::scaling::Context::get(
