@@ -36,6 +36,15 @@ while (($#)); do
   esac
 done
 [[ -x "$bin" ]] || { echo "gpu-check: no dualcot binary at $bin (build with ./x cargo build --release)" >&2; exit 1; }
+# The binary links the system's FFmpeg libraries (in-process video decoding); a bare machine may
+# lack them. Say which, before anything runs.
+missing="$(LD_LIBRARY_PATH="${LD_LIBRARY_PATH:-}" ldd "$bin" 2>/dev/null | awk '/not found/ {print $1}' | grep -v -e '^libtorch' -e '^libc10' || true)"
+if [[ -n "$missing" ]]; then
+  echo "gpu-check: $bin needs shared libraries this machine lacks: $(echo $missing)" >&2
+  echo "  (Debian 12: libavformat59 libavcodec59 libavutil57 libswscale6 and their dependencies;" >&2
+  echo "   without network, 'apt-get download' them elsewhere and 'dpkg -x' each .deb here)" >&2
+  exit 1
+fi
 mkdir -p "$out"
 work="$(mktemp -d)"
 trap 'rm -rf "$work"' EXIT
