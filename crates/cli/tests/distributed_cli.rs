@@ -9,8 +9,7 @@
 
 mod common;
 
-use common::{repo, tmp};
-use std::collections::BTreeMap;
+use common::{free_port, losses, repo, tmp};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::sync::OnceLock;
@@ -96,22 +95,6 @@ fn under_torchrun(out: &Path, steps: u64, extra: &[&str], resume: bool) {
         .output()
         .unwrap();
     check(o, "torchrun with 2 ranks");
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-fn losses(out: &Path) -> BTreeMap<u64, f64> {
-    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
-    text.lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .map(|v| (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap()))
-        .collect()
 }
 
 fn checkpoint(out: &Path, step: u64) -> PathBuf {
@@ -239,34 +222,47 @@ fn a_killed_rank_is_named_by_the_survivor_within_the_timeout() {
     let out = tmp("dist-killed");
     let timeout = ["optim.dist_timeout_s=20"];
     let mut children = spawn_ranks(&out, 100_000, [&timeout, &timeout]);
-    // wait for rank 0's first logged steps
+    wait_for_steps(&out, 2);
+    children[1].kill().unwrap();
+    let (status, _, err) = exits_within(children.remove(0), Duration::from_secs(40));
+    assert!(!status.success(), "rank 0 exited 0");
+    assert!(err.contains("rank 0 of 2"), "{err}");
+    assert!(err.contains("rank 1 stopped responding"), "{err}");
+    let _ = children[0].wait();
+}
+
+/// Waits (at most 2 minutes) until rank 0 has logged `n` steps.
+fn wait_for_steps(out: &Path, n: usize) {
     let start = Instant::now();
-    while losses_if_any(&out) < 2 {
+    while losses_if_any(out) < n {
         assert!(
             start.elapsed() < Duration::from_secs(120),
             "no steps were logged"
         );
         std::thread::sleep(Duration::from_millis(100));
     }
-    children[1].kill().unwrap();
-    let killed = Instant::now();
-    let mut survivor = children.remove(0);
+}
+
+/// The exit of `child`, which must come within `limit`: its status, how long it took, its
+/// stderr.
+fn exits_within(
+    mut child: std::process::Child,
+    limit: Duration,
+) -> (std::process::ExitStatus, Duration, String) {
+    let start = Instant::now();
     let status = loop {
-        if let Some(s) = survivor.try_wait().unwrap() {
+        if let Some(s) = child.try_wait().unwrap() {
             break s;
         }
         assert!(
-            killed.elapsed() < Duration::from_secs(40),
-            "rank 0 still running 40 s after rank 1 was killed"
+            start.elapsed() < limit,
+            "rank 0 still running {limit:?} after the other rank went"
         );
         std::thread::sleep(Duration::from_millis(100));
     };
-    let err = survivor.wait_with_output().unwrap().stderr;
-    let err = String::from_utf8_lossy(&err);
-    assert!(!status.success(), "rank 0 exited 0");
-    assert!(err.contains("rank 0 of 2"), "{err}");
-    assert!(err.contains("rank 1 stopped responding"), "{err}");
-    let _ = children[0].wait();
+    let took = start.elapsed();
+    let err = child.wait_with_output().unwrap().stderr;
+    (status, took, String::from_utf8_lossy(&err).into_owned())
 }
 
 fn losses_if_any(out: &Path) -> usize {
@@ -400,14 +396,7 @@ fn a_stopped_rank_times_the_others_out_naming_it() {
     let out = tmp("dist-stopped");
     let timeout = ["optim.dist_timeout_s=5"];
     let mut children = spawn_ranks(&out, 100_000, [&timeout, &timeout]);
-    let start = Instant::now();
-    while losses_if_any(&out) < 2 {
-        assert!(
-            start.elapsed() < Duration::from_secs(120),
-            "no steps were logged"
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    wait_for_steps(&out, 2);
     // a hang, not an exit: the process stays, its sockets stay open
     let pid = children[1].id().to_string();
     assert!(Command::new("kill")
@@ -415,22 +404,9 @@ fn a_stopped_rank_times_the_others_out_naming_it() {
         .status()
         .unwrap()
         .success());
-    let stopped = Instant::now();
-    let mut survivor = children.remove(0);
-    let status = loop {
-        if let Some(s) = survivor.try_wait().unwrap() {
-            break s;
-        }
-        assert!(
-            stopped.elapsed() < Duration::from_secs(30),
-            "rank 0 still running 30 s after rank 1 stopped (timeout 5 s)"
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    let waited = stopped.elapsed();
+    let (status, waited, err) = exits_within(children.remove(0), Duration::from_secs(30));
     let _ = children[0].kill();
     let _ = children[0].wait();
-    let err = String::from_utf8_lossy(&survivor.wait_with_output().unwrap().stderr).to_string();
     assert!(!status.success(), "rank 0 exited 0");
     assert!(err.contains("rank 1 stopped responding"), "{err}");
     println!("rank 0 stopped {waited:?} after rank 1 hung: {err}");

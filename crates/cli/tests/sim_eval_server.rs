@@ -44,16 +44,8 @@ impl Drop for Served {
     }
 }
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
 fn serve(checkpoint: &Path, seed: u64) -> Served {
-    let port = free_port();
+    let port = common::free_port();
     let child = dualcot()
         .args(["serve", "--checkpoint"])
         .arg(checkpoint)
@@ -145,7 +137,7 @@ fn served_evaluation_matches_in_process_exactly() {
 
 #[test]
 fn no_server_is_a_clear_error() {
-    let port = free_port();
+    let port = common::free_port();
     let run = dualcot()
         .args(EVAL)
         .args(["--server", &format!("ws://127.0.0.1:{port}")])

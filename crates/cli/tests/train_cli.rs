@@ -8,8 +8,7 @@
 
 mod common;
 
-use common::{repo, tmp};
-use std::collections::BTreeMap;
+use common::{losses, repo, tmp};
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -53,16 +52,6 @@ fn train_cmd(dataset: &Path, out: &Path, resume: bool) -> Command {
         cmd.arg("--resume");
     }
     cmd
-}
-
-/// Loss per step from metrics.jsonl; a step logged twice (before a kill and after the resume)
-/// keeps its last value.
-fn losses(out: &Path) -> BTreeMap<u64, f64> {
-    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
-    text.lines()
-        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
-        .map(|v| (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap()))
-        .collect()
 }
 
 #[test]

@@ -8,7 +8,6 @@
 
 #include "group.h"
 
-#include <torch/csrc/distributed/c10d/PrefixStore.hpp>
 #include <torch/csrc/distributed/c10d/ProcessGroupGloo.hpp>
 #include <torch/csrc/distributed/c10d/TCPStore.hpp>
 
@@ -107,9 +106,7 @@ void* dc_gloo_new(void* store, const char* prefix, int rank, int world, int64_t 
                   char* err, size_t err_len) {
   void* out = nullptr;
   dc_guard(err, err_len, [&] {
-    auto base = c10::intrusive_ptr<c10d::Store>::unsafe_reclaim_from_nonowning(
-        static_cast<c10d::Store*>(store));
-    auto prefixed = c10::make_intrusive<c10d::PrefixStore>(std::string(prefix), base);
+    auto prefixed = dc_prefixed(store, prefix);
     auto options = c10d::ProcessGroupGloo::Options::create(std::chrono::milliseconds(timeout_ms));
     options->devices.push_back(gloo_device());
     auto* group = new dc_group();

@@ -4,6 +4,7 @@
 
 #include <ATen/ATen.h>
 #include <torch/csrc/distributed/c10d/Backend.hpp>
+#include <torch/csrc/distributed/c10d/PrefixStore.hpp>
 #include <torch/csrc/distributed/c10d/Store.hpp>
 
 #include <cstring>
@@ -13,6 +14,14 @@ struct dc_group {
   c10::intrusive_ptr<c10d::Store> store;
   c10::intrusive_ptr<c10d::Backend> backend;
 };
+
+// The caller's store (borrowed: the caller keeps it alive) under `prefix`, where a process
+// group's ranks meet.
+inline c10::intrusive_ptr<c10d::Store> dc_prefixed(void* store, const char* prefix) {
+  auto base = c10::intrusive_ptr<c10d::Store>::unsafe_reclaim_from_nonowning(
+      static_cast<c10d::Store*>(store));
+  return c10::make_intrusive<c10d::PrefixStore>(std::string(prefix), base);
+}
 
 // Copies `msg` into the caller's buffer, always NUL-terminated.
 inline void dc_set_error(char* err, size_t err_len, const std::string& msg) {

@@ -4,7 +4,6 @@
 
 #include "group.h"
 
-#include <torch/csrc/distributed/c10d/PrefixStore.hpp>
 #include <torch/csrc/distributed/c10d/ProcessGroupNCCL.hpp>
 
 #include <chrono>
@@ -17,9 +16,7 @@ void* dc_nccl_new(void* store, const char* prefix, int rank, int world, int64_t 
                   char* err, size_t err_len) {
   void* out = nullptr;
   dc_guard(err, err_len, [&] {
-    auto base = c10::intrusive_ptr<c10d::Store>::unsafe_reclaim_from_nonowning(
-        static_cast<c10d::Store*>(store));
-    auto prefixed = c10::make_intrusive<c10d::PrefixStore>(std::string(prefix), base);
+    auto prefixed = dc_prefixed(store, prefix);
     auto options = c10d::ProcessGroupNCCL::Options::create();
     options->timeout = std::chrono::milliseconds(timeout_ms);
     auto* group = new dc_group();

@@ -80,7 +80,7 @@ pub fn train_step(
     let ranks = models.ranks.map(|(r, _)| r);
     let world = ranks.map_or(1, Ranks::world);
     opt.zero_grad();
-    if let Some((_, trainable)) = models.ranks {
+    if let Some((_, trainable)) = models.ranks.filter(|(r, _)| r.zero()) {
         // under ZeRO-1 the optimizer zeroes only the parameters this rank owns
         for (_, t) in trainable {
             let mut g = t.grad();

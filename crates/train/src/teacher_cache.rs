@@ -319,8 +319,23 @@ impl TeacherCache {
     /// The cache at `path`, which another process (rank 0) has just built for `key`: one that
     /// is missing, stale or truncated here is an error.
     pub fn open_built_elsewhere(path: &Path, key: &CacheKey) -> Result<(Self, CacheStatus)> {
-        let start = Instant::now();
-        let why = match Self::try_open(path, key)? {
+        Self::open_current(path, key, Instant::now())?.map_err(|why| {
+            TrainError::Input(format!(
+                "the teacher cache rank 0 prepared at {} cannot be used here ({why}); every rank \
+                 must see the same output.dir (or data.teacher_cache_dir)",
+                path.display()
+            ))
+        })
+    }
+
+    /// The cache at `path` when it is up to date for `key` (with its status, timed from
+    /// `start`), or why it is not: missing, stale or corrupt.
+    fn open_current(
+        path: &Path,
+        key: &CacheKey,
+        start: Instant,
+    ) -> Result<std::result::Result<(Self, CacheStatus), String>> {
+        Ok(match Self::try_open(path, key)? {
             Ok(cache) => {
                 let status = CacheStatus {
                     path: path.to_owned(),
@@ -328,17 +343,12 @@ impl TeacherCache {
                     built: None,
                     seconds: start.elapsed().as_secs_f64(),
                 };
-                return Ok((cache, status));
+                Ok((cache, status))
             }
-            Err(Unusable::Missing) => "it is missing".to_owned(),
-            Err(Unusable::Stale(m)) => format!("it is stale: {m}"),
-            Err(Unusable::Corrupt(m)) => m,
-        };
-        Err(TrainError::Input(format!(
-            "the teacher cache rank 0 prepared at {} cannot be used here ({why}); every rank \
-             must see the same output.dir (or data.teacher_cache_dir)",
-            path.display()
-        )))
+            Err(Unusable::Missing) => Err("no cache yet".to_owned()),
+            Err(Unusable::Stale(m)) => Err(format!("stale: {m}")),
+            Err(Unusable::Corrupt(m)) => Err(m),
+        })
     }
 
     /// The cache at `path` when it is up to date for `key`; otherwise (missing, stale,
@@ -351,19 +361,9 @@ impl TeacherCache {
         features: &dyn Fn(&Sample) -> Result<Tensor>,
     ) -> Result<(Self, CacheStatus)> {
         let start = Instant::now();
-        let built = match Self::try_open(path, key)? {
-            Ok(cache) => {
-                let status = CacheStatus {
-                    path: path.to_owned(),
-                    frames: cache.len(),
-                    built: None,
-                    seconds: start.elapsed().as_secs_f64(),
-                };
-                return Ok((cache, status));
-            }
-            Err(Unusable::Missing) => "no cache yet".to_owned(),
-            Err(Unusable::Stale(m)) => format!("stale: {m}"),
-            Err(Unusable::Corrupt(m)) => m,
+        let built = match Self::open_current(path, key, start)? {
+            Ok(opened) => return Ok(opened),
+            Err(why) => why,
         };
         let cache = Self::build(path, key, reader, workers, features)?;
         let status = CacheStatus {

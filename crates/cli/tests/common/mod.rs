@@ -47,13 +47,28 @@ pub fn serve(checkpoint: &Path) -> (Child, u16) {
     serve_with(checkpoint, &[])
 }
 
-/// [`serve`] with more arguments.
-pub fn serve_with(checkpoint: &Path, args: &[&str]) -> (Child, u16) {
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
+/// A local TCP port free at the time of the call.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
         .unwrap()
-        .port();
+        .port()
+}
+
+/// Loss per step from a run's metrics.jsonl; a step logged twice (before a kill and after the
+/// resume) keeps its last value.
+pub fn losses(out: &Path) -> std::collections::BTreeMap<u64, f64> {
+    let text = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    text.lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok())
+        .map(|v| (v["step"].as_u64().unwrap(), v["loss"].as_f64().unwrap()))
+        .collect()
+}
+
+/// [`serve`] with more arguments.
+pub fn serve_with(checkpoint: &Path, args: &[&str]) -> (Child, u16) {
+    let port = free_port();
     let server = dualcot()
         .args(["serve", "--checkpoint"])
         .arg(checkpoint)

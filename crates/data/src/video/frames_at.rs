@@ -170,6 +170,18 @@ fn missing_frame_error(
         // The seek landed past the last frame: find it from the packets (no decoding).
         last_packet_time(path).ok().flatten()
     };
+    missing_frame(path, ts, tolerance_s, last, all_pts)
+}
+
+/// The error for timestamp `ts` that no frame matched: past the end when `last` (the video's
+/// last frame, when known) is before it, else the nearest of the `decoded` frames' times.
+pub(super) fn missing_frame(
+    path: &Path,
+    ts: f64,
+    tolerance_s: f64,
+    last: Option<f64>,
+    decoded: &[f64],
+) -> DataError {
     if let Some(last) = last.filter(|&last| ts > last + tolerance_s) {
         return video_err(
             path,
@@ -179,7 +191,7 @@ fn missing_frame_error(
             ),
         );
     }
-    let nearest = all_pts
+    let nearest = decoded
         .iter()
         .copied()
         .min_by(|a, b| (a - ts).abs().total_cmp(&(b - ts).abs()));

@@ -272,40 +272,13 @@ impl VideoReader {
     }
 
     fn missing(&self, ts: f64, tolerance_s: f64) -> crate::DataError {
-        let last = self.seen.last().copied();
-        if let (true, Some(last)) = (self.at_end && self.held.is_none(), last) {
-            if ts > last + tolerance_s {
-                return video_err(
-                    &self.path,
-                    format!(
-                        "timestamp {ts} s is past the end of the video: its last frame is at \
-                         {last} s (tolerance_s {tolerance_s})"
-                    ),
-                );
-            }
-        }
-        match self
+        // the last decoded frame is the video's last when the demuxer reached the end
+        let last = self
             .seen
-            .iter()
+            .last()
             .copied()
-            .min_by(|a, b| (a - ts).abs().total_cmp(&(b - ts).abs()))
-        {
-            Some(p) => video_err(
-                &self.path,
-                format!(
-                    "no frame within tolerance_s {tolerance_s} of timestamp {ts} s: the nearest \
-                     decoded frame is at {p} s ({:.6} s off)",
-                    (p - ts).abs()
-                ),
-            ),
-            None => video_err(
-                &self.path,
-                format!(
-                    "no frame within tolerance_s {tolerance_s} of timestamp {ts} s: nothing \
-                     decoded"
-                ),
-            ),
-        }
+            .filter(|_| self.at_end && self.held.is_none());
+        super::frames_at::missing_frame(&self.path, ts, tolerance_s, last, &self.seen)
     }
 }
 
