@@ -49,6 +49,24 @@ pub struct LoaderArgs {
     /// Print one JSON object as the last line.
     #[arg(long)]
     json: bool,
+    /// Time these existing datasets (e.g. recorded by `sim record`) instead of writing
+    /// synthetic ones; each (dataset, threads) runs in its own process, which reports its
+    /// peak resident memory.
+    #[arg(long, value_delimiter = ',')]
+    dataset: Vec<PathBuf>,
+    /// Camera features read from `--dataset`s.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "observation.images.image,observation.images.wrist_image"
+    )]
+    cameras: Vec<String>,
+    /// MiB of decoded frames the loader keeps between batches (`data.frame_cache_mb`).
+    #[arg(long, default_value_t = 0)]
+    cache_mb: usize,
+    /// Internal: time one dataset with one thread count in this process and print its row.
+    #[arg(long, hide = true)]
+    child: bool,
 }
 
 fn storage_options(name: &str) -> Result<Option<data::video::EncodeOptions>> {
@@ -65,13 +83,16 @@ fn storage_options(name: &str) -> Result<Option<data::video::EncodeOptions>> {
 }
 
 /// One run of the loader: samples/s after the first batch and the batches' latencies.
-fn time_loader(root: &Path, args: &LoaderArgs, threads: usize) -> Result<(f64, Timings)> {
-    let ds = LeRobotDataset::open(root)?;
+fn time_loader(
+    root: &Path,
+    cameras: &[String],
+    args: &LoaderArgs,
+    threads: usize,
+) -> Result<(f64, Timings)> {
+    let mut ds = LeRobotDataset::open(root)?;
+    ds.set_frame_cache(args.cache_mb << 20);
     let schema = SampleSchema {
-        cameras: data::synthetic::CAMERAS
-            .iter()
-            .map(|c| (*c).to_owned())
-            .collect(),
+        cameras: cameras.to_vec(),
         horizon: args.horizon,
         ..Default::default()
     };
@@ -144,7 +165,115 @@ fn lerobot_reference(
     serde_json::from_str(last).context("LeRobot's loader printed no JSON")
 }
 
+/// One row measured in this process: a `--child` run, or a row of the table.
+fn row(
+    root: &Path,
+    cameras: &[String],
+    args: &LoaderArgs,
+    threads: usize,
+) -> Result<serde_json::Value> {
+    let (sps, lat) = time_loader(root, cameras, args, threads)?;
+    let peak = train::memory::rss().map(|(_, peak)| peak as f64 / f64::from(1 << 20));
+    Ok(serde_json::json!({
+        "threads": threads, "samples_per_s": sps,
+        "p90_batch_ms": lat.p90_ms, "median_batch_ms": lat.median_ms, "peak_rss_mb": peak,
+    }))
+}
+
+/// Bytes of the files under `dir`.
+fn dir_bytes(dir: &Path) -> u64 {
+    let Ok(entries) = std::fs::read_dir(dir) else {
+        return 0;
+    };
+    entries
+        .flatten()
+        .map(|e| match e.file_type() {
+            Ok(t) if t.is_dir() => dir_bytes(&e.path()),
+            _ => e.metadata().map_or(0, |m| m.len()),
+        })
+        .sum()
+}
+
+/// `--dataset`: every (dataset, threads) in a child process of its own, so each reports its
+/// own peak resident memory.
+fn run_on_datasets(args: &LoaderArgs) -> Result<()> {
+    let exe = std::env::current_exe().context("finding the dualcot binary")?;
+    let mut rows = Vec::new();
+    println!(
+        "| dataset | size on disk | frames | threads | samples/s | p90 batch ms | peak RSS MiB |"
+    );
+    println!("|---|---|---|---|---|---|---|");
+    for root in &args.dataset {
+        let frames = LeRobotDataset::open(root)
+            .with_context(|| format!("opening {}", root.display()))?
+            .len();
+        let bytes = dir_bytes(root);
+        for &threads in &args.threads {
+            let out = Command::new(&exe)
+                .args(["bench", "loader", "--child"])
+                .arg("--dataset")
+                .arg(root)
+                .args(["--cameras", &args.cameras.join(",")])
+                .args(["--threads", &threads.to_string()])
+                .args(["--batch-size", &args.batch_size.to_string()])
+                .args(["--horizon", &args.horizon.to_string()])
+                .args(["--batches", &args.batches.to_string()])
+                .args(["--cache-mb", &args.cache_mb.to_string()])
+                .output()
+                .context("running the loader in a child process")?;
+            if !out.status.success() {
+                bail!(
+                    "the loader on {} failed ({}): {}",
+                    root.display(),
+                    out.status,
+                    String::from_utf8_lossy(&out.stderr)
+                );
+            }
+            let text = String::from_utf8_lossy(&out.stdout);
+            let line = text
+                .lines()
+                .rev()
+                .find(|l| l.starts_with('{'))
+                .unwrap_or("");
+            let mut r: serde_json::Value =
+                serde_json::from_str(line).context("the loader's child printed no JSON row")?;
+            r["dataset"] = serde_json::json!(root);
+            r["dataset_bytes"] = serde_json::json!(bytes);
+            r["frames"] = serde_json::json!(frames);
+            println!(
+                "| {} | {:.2} GB | {frames} | {threads} | {:.1} | {:.1} | {:.0} |",
+                root.display(),
+                bytes as f64 / 1e9,
+                r["samples_per_s"].as_f64().unwrap_or(f64::NAN),
+                r["p90_batch_ms"].as_f64().unwrap_or(f64::NAN),
+                r["peak_rss_mb"].as_f64().unwrap_or(f64::NAN),
+            );
+            rows.push(r);
+        }
+    }
+    if args.json {
+        println!("{}", serde_json::json!({"rows": rows, "reference": null}));
+    }
+    Ok(())
+}
+
 pub fn run(args: &LoaderArgs) -> Result<()> {
+    if args.child {
+        let [root] = args.dataset.as_slice() else {
+            bail!("--child times exactly one --dataset");
+        };
+        let [threads] = args.threads.as_slice() else {
+            bail!("--child times exactly one --threads count");
+        };
+        println!("{}", row(root, &args.cameras, args, *threads)?);
+        return Ok(());
+    }
+    if !args.dataset.is_empty() {
+        if args.reference.is_some() {
+            bail!("--reference times the synthetic datasets; leave out --dataset");
+        }
+        return run_on_datasets(args);
+    }
     let python = match args.reference.as_deref() {
         None => None,
         Some("lerobot") => Some(args.reference_python.clone().context(
@@ -179,12 +308,16 @@ pub fn run(args: &LoaderArgs) -> Result<()> {
             "  {storage}: written in {:.1} s",
             start.elapsed().as_secs_f64()
         );
+        let cameras: Vec<String> = data::synthetic::CAMERAS
+            .iter()
+            .map(|c| (*c).to_owned())
+            .collect();
         for &threads in &args.threads {
-            let (sps, lat) = time_loader(&root, args, threads)?;
-            rows.push(serde_json::json!({
-                "storage": storage, "threads": threads, "samples_per_s": sps,
-                "p90_batch_ms": lat.p90_ms, "median_batch_ms": lat.median_ms,
-            }));
+            let mut r = row(&root, &cameras, args, threads)?;
+            r["storage"] = serde_json::json!(storage);
+            // one process measures every row, so its peak only grows: not a per-row number
+            r.as_object_mut().map(|o| o.remove("peak_rss_mb"));
+            rows.push(r);
             if let Some(py) = &python {
                 let r = lerobot_reference(py, &root, args, threads)?;
                 reference_rows.push(serde_json::json!({

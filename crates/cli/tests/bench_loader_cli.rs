@@ -62,3 +62,45 @@ fn bench_loader_reports_every_storage_and_thread_count() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--storage webp: png, av1 or h264"));
 }
+
+#[test]
+fn bench_loader_on_recorded_datasets_reports_each_processes_peak_memory() {
+    let dir = common::tmp("bench-loader-recorded");
+    common::record_goal_demos(&dir);
+    let out = common::dualcot()
+        .args(["bench", "loader", "--dataset"])
+        .arg(&dir)
+        .args(["--threads", "1,2", "--batch-size", "8", "--batches", "2"])
+        .args(["--cache-mb", "16", "--json"])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    let last: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+    let rows = last["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2, "{last}");
+    let frames = data::dataset::LeRobotDataset::open(&dir).unwrap().len() as u64;
+    for (r, threads) in rows.iter().zip([1, 2]) {
+        assert_eq!(r["threads"].as_u64(), Some(threads), "{r}");
+        assert_eq!(r["frames"].as_u64(), Some(frames), "{r}");
+        assert!(r["dataset_bytes"].as_u64().unwrap() > 0, "{r}");
+        assert!(r["samples_per_s"].as_f64().unwrap() > 0.0, "{r}");
+        // a child process with libtorch loaded holds tens of MiB at least
+        assert!(r["peak_rss_mb"].as_f64().unwrap() > 10.0, "{r}");
+    }
+
+    let missing = common::dualcot()
+        .args(["bench", "loader", "--dataset", "/nonexistent/dataset"])
+        .output()
+        .unwrap();
+    assert!(!missing.status.success());
+    assert!(
+        String::from_utf8_lossy(&missing.stderr).contains("/nonexistent/dataset"),
+        "{}",
+        String::from_utf8_lossy(&missing.stderr)
+    );
+}

@@ -2,6 +2,8 @@
 //! token ids from the data parquet files, and camera images from parquet (PNG/JPEG bytes) or
 //! from mp4 files decoded at the frame's timestamp.
 
+use crate::frame_cache::FrameCache;
+use crate::lazy_images::LazyImages;
 use crate::meta::{format_path, read_episodes, read_tasks, Episode, Info, Version};
 use crate::table::{Column, Table};
 use crate::{video, DataError, Result};
@@ -34,10 +36,15 @@ pub struct LeRobotDataset {
     pub version: Version,
     pub tasks: BTreeMap<i64, String>,
     pub episodes: Vec<Episode>,
+    /// Each data file's columns but the camera images.
     tables: Vec<Table>,
+    /// Each data file's camera images (features of dtype `image`), read by row when asked.
+    images: Vec<Option<LazyImages>>,
     frames: Vec<FrameRef>,
     /// episode index -> its frames' range in `frames`
     episode_frames: BTreeMap<i64, Range<usize>>,
+    /// Decoded frames kept between batches (see [`LeRobotDataset::set_frame_cache`]).
+    frame_cache: Option<FrameCache>,
 }
 
 impl LeRobotDataset {
@@ -71,9 +78,25 @@ impl LeRobotDataset {
                 files.push(path);
             }
         }
+        let image_keys: Vec<String> = info
+            .features
+            .iter()
+            .filter(|(_, f)| f.dtype == "image")
+            .map(|(k, _)| k.clone())
+            .collect();
         let tables = files
             .iter()
-            .map(|p| Table::read(p))
+            .map(|p| Table::read_except(p, &image_keys))
+            .collect::<Result<Vec<_>>>()?;
+        let images = files
+            .iter()
+            .map(|p| {
+                if image_keys.is_empty() {
+                    Ok(None)
+                } else {
+                    LazyImages::open(p, &image_keys).map(Some)
+                }
+            })
             .collect::<Result<Vec<_>>>()?;
         let mut frames = Vec::new();
         for (t, table) in tables.iter().enumerate() {
@@ -112,8 +135,10 @@ impl LeRobotDataset {
             tasks,
             episodes,
             tables,
+            images,
             frames,
             episode_frames,
+            frame_cache: None,
         };
         ds.check()?;
         Ok(ds)
@@ -130,8 +155,21 @@ impl LeRobotDataset {
                 )));
             }
         }
+        for (t, table) in self.tables.iter().enumerate() {
+            let image_rows = self.images[t].as_ref().map_or(table.rows, LazyImages::rows);
+            if image_rows != table.rows {
+                return Err(DataError::format(
+                    &table.path,
+                    format!(
+                        "{} rows but its image columns have {image_rows}",
+                        table.rows
+                    ),
+                ));
+            }
+        }
         for (key, feature) in &self.info.features {
-            if feature.dtype == "video" {
+            // videos live in mp4 files; images were found when the files were opened
+            if feature.dtype == "video" || feature.dtype == "image" {
                 continue;
             }
             let table = &self.tables[0];
@@ -258,22 +296,45 @@ impl LeRobotDataset {
         }
     }
 
-    /// Images of camera `key` at the given frames. Video frames of one file are decoded in one
-    /// sequential pass.
+    /// Keeps up to `bytes` of decoded frames in memory between calls (least recently used
+    /// leave first), so frames asked for again are not decoded again; 0 turns it off.
+    pub fn set_frame_cache(&mut self, bytes: usize) {
+        self.frame_cache = (bytes > 0).then(|| FrameCache::new(bytes));
+    }
+
+    pub fn frame_cache(&self) -> Option<&FrameCache> {
+        self.frame_cache.as_ref()
+    }
+
+    /// Images of camera `key` at the given frames: from the frame cache where it has them,
+    /// the rest decoded (all of one file's in one call).
     pub fn images(&self, key: &str, indices: &[usize]) -> Result<Vec<RgbImage>> {
         let feature = self.info.feature(&self.root, key)?;
-        if feature.dtype == "image" {
-            return indices
-                .iter()
-                .map(|&i| self.parquet_image(key, i))
-                .collect();
+        let decode = match feature.dtype.as_str() {
+            "image" => Self::parquet_images,
+            "video" => Self::video_images,
+            other => {
+                return Err(self.err(format!("feature `{key}` is {other}, not an image or video")))
+            }
+        };
+        let Some(cache) = &self.frame_cache else {
+            return decode(self, key, indices);
+        };
+        let mut out: Vec<Option<RgbImage>> = indices.iter().map(|&i| cache.get(key, i)).collect();
+        let missing: Vec<usize> = (0..indices.len()).filter(|&s| out[s].is_none()).collect();
+        if !missing.is_empty() {
+            let wanted: Vec<usize> = missing.iter().map(|&s| indices[s]).collect();
+            for (&slot, img) in missing.iter().zip(decode(self, key, &wanted)?) {
+                cache.insert(key, indices[slot], &img);
+                out[slot] = Some(img);
+            }
         }
-        if feature.dtype != "video" {
-            return Err(self.err(format!(
-                "feature `{key}` is {}, not an image or video",
-                feature.dtype
-            )));
-        }
+        self.every_frame(key, out)
+    }
+
+    /// Frames of camera `key` from its mp4 files, decoded in process: requests grouped by file
+    /// and, within a file, into runs of nearby frames.
+    fn video_images(&self, key: &str, indices: &[usize]) -> Result<Vec<RgbImage>> {
         // group requests by file
         let mut by_file: BTreeMap<PathBuf, Vec<(usize, f64)>> = BTreeMap::new();
         for (slot, &i) in indices.iter().enumerate() {
@@ -313,6 +374,11 @@ impl LeRobotDataset {
                 out[slot] = Some(img);
             }
         }
+        self.every_frame(key, out)
+    }
+
+    /// `out` with every slot filled, or an error naming the camera.
+    fn every_frame(&self, key: &str, out: Vec<Option<RgbImage>>) -> Result<Vec<RgbImage>> {
         out.into_iter()
             .map(|o| {
                 o.ok_or_else(|| {
@@ -322,17 +388,31 @@ impl LeRobotDataset {
             .collect()
     }
 
-    fn parquet_image(&self, key: &str, index: usize) -> Result<RgbImage> {
-        let (col, row) = self.column(key, index)?;
-        let Column::Bytes(v) = col else {
-            return Err(self.err(format!("image feature `{key}` is not stored as bytes")));
-        };
-        let bytes = v[row]
-            .as_deref()
-            .ok_or_else(|| self.err(format!("frame {index}: image `{key}` is empty")))?;
-        let img = image::load_from_memory(bytes)
-            .map_err(|e| self.err(format!("frame {index}: image `{key}`: {e}")))?;
-        Ok(models::processor::to_rgb_like_pil(img))
+    /// Images of camera `key` stored in the data files: each file's rows read in one call.
+    fn parquet_images(&self, key: &str, indices: &[usize]) -> Result<Vec<RgbImage>> {
+        let mut by_table: BTreeMap<usize, Vec<(usize, usize)>> = BTreeMap::new();
+        for (slot, &i) in indices.iter().enumerate() {
+            let f = self.frame(i)?;
+            by_table.entry(f.table).or_default().push((slot, f.row));
+        }
+        let mut out: Vec<Option<RgbImage>> = vec![None; indices.len()];
+        for (table, wanted) in by_table {
+            let lazy = self.images[table].as_ref().ok_or_else(|| {
+                self.err(format!(
+                    "image feature `{key}` has no column in the data files"
+                ))
+            })?;
+            let rows: Vec<usize> = wanted.iter().map(|w| w.1).collect();
+            for ((slot, _), bytes) in wanted.into_iter().zip(lazy.read(key, &rows)?) {
+                let index = indices[slot];
+                let bytes = bytes
+                    .ok_or_else(|| self.err(format!("frame {index}: image `{key}` is empty")))?;
+                let img = image::load_from_memory(&bytes)
+                    .map_err(|e| self.err(format!("frame {index}: image `{key}`: {e}")))?;
+                out[slot] = Some(models::processor::to_rgb_like_pil(img));
+            }
+        }
+        self.every_frame(key, out)
     }
 
     /// The mp4 holding camera `key` for a frame, and the frame's time in that file.

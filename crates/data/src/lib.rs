@@ -15,7 +15,9 @@
 pub mod cot;
 pub mod dataset;
 pub mod error;
+pub mod frame_cache;
 pub mod inspect;
+pub mod lazy_images;
 pub mod loader;
 pub mod meta;
 pub mod normalize;

@@ -4,6 +4,7 @@
 
 use crate::cot::{CotReader, CotSource};
 use crate::dataset::LeRobotDataset;
+use crate::transforms::ImageTransform;
 use crate::{DataError, Result};
 use image::RgbImage;
 use serde::{Deserialize, Serialize};
@@ -58,6 +59,8 @@ pub struct SampleReader<'a> {
     pub dataset: &'a LeRobotDataset,
     pub schema: SampleSchema,
     cot: CotReader,
+    /// Applied to the first `.1` cameras' images as samples are built.
+    transform: Option<(ImageTransform, usize)>,
 }
 
 impl<'a> SampleReader<'a> {
@@ -78,14 +81,31 @@ impl<'a> SampleReader<'a> {
             dataset,
             schema,
             cot,
+            transform: None,
         })
+    }
+
+    /// Applies `transform` (resize, pad, 180° rotation) to the first `cameras` images of every
+    /// sample where the sample is built, i.e. on the loader's worker threads, so the trainer's
+    /// thread receives them ready.
+    pub fn with_transform(mut self, transform: ImageTransform, cameras: usize) -> Self {
+        self.transform = (!transform.is_identity()).then_some((transform, cameras));
+        self
     }
 
     /// Samples of the given frames; images of each camera are fetched in one batched call.
     pub fn samples(&self, indices: &[usize]) -> Result<Vec<Sample>> {
         let mut per_camera = Vec::with_capacity(self.schema.cameras.len());
-        for key in &self.schema.cameras {
-            per_camera.push(self.dataset.images(key, indices)?);
+        for (c, key) in self.schema.cameras.iter().enumerate() {
+            let mut images = self.dataset.images(key, indices)?;
+            if let Some((transform, cameras)) = &self.transform {
+                if c < *cameras {
+                    for img in &mut images {
+                        *img = transform.apply(img)?;
+                    }
+                }
+            }
+            per_camera.push(images);
         }
         let mut out = Vec::with_capacity(indices.len());
         for (slot, &index) in indices.iter().enumerate() {

@@ -12,7 +12,7 @@ use arrow_array::types::{Float32Type, Float64Type, Int32Type, Int64Type};
 use arrow_array::{Array, ArrayRef, RecordBatch, StructArray};
 use arrow_schema::{DataType, Field, Fields, Schema};
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::arrow::ArrowWriter;
+use parquet::arrow::{ArrowWriter, ProjectionMask};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -89,13 +89,31 @@ pub struct Table {
 
 impl Table {
     pub fn read(path: &Path) -> Result<Self> {
+        Self::read_except(path, &[])
+    }
+
+    /// Reads every column but the top-level columns named in `skip` (e.g. camera images, which
+    /// [`crate::lazy_images::LazyImages`] reads by row when asked).
+    pub fn read_except(path: &Path, skip: &[String]) -> Result<Self> {
         let err = |message: String| DataError::Parquet {
             path: path.to_owned(),
             message,
         };
         let file = std::fs::File::open(path).map_err(|e| DataError::io(path, e))?;
-        let reader = ParquetRecordBatchReaderBuilder::try_new(file)
-            .map_err(|e| err(e.to_string()))?
+        let builder =
+            ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| err(e.to_string()))?;
+        let schema = builder.parquet_schema();
+        let roots: Vec<usize> = schema
+            .root_schema()
+            .get_fields()
+            .iter()
+            .enumerate()
+            .filter(|(_, f)| !skip.iter().any(|s| s == f.name()))
+            .map(|(i, _)| i)
+            .collect();
+        let mask = ProjectionMask::roots(schema, roots);
+        let reader = builder
+            .with_projection(mask)
             .build()
             .map_err(|e| err(e.to_string()))?;
         let mut columns: BTreeMap<String, Column> = BTreeMap::new();
@@ -167,7 +185,7 @@ impl Table {
     }
 }
 
-fn kind(c: &Column) -> String {
+pub(crate) fn kind(c: &Column) -> String {
     match c {
         Column::F32 { width, .. } => format!("float[{width}]"),
         Column::I64(_) => "int64".into(),
@@ -179,7 +197,7 @@ fn kind(c: &Column) -> String {
     }
 }
 
-fn convert(array: &dyn Array) -> std::result::Result<Column, String> {
+pub(crate) fn convert(array: &dyn Array) -> std::result::Result<Column, String> {
     Ok(match array.data_type() {
         DataType::Float32 => Column::F32 {
             width: 1,
@@ -339,6 +357,11 @@ fn numbers_or_ids(
         .map(Column::I64Lists)
 }
 
+/// Rows per row group of a file holding images.
+pub const IMAGE_ROWS_PER_GROUP: usize = 100;
+/// Rows per data page of a file holding images (best effort: parquet checks it per batch).
+pub const IMAGE_ROWS_PER_PAGE: usize = 4;
+
 /// Writes `columns` (all of `rows` rows) as one parquet file (snappy), atomically.
 pub fn write(path: &Path, columns: &[(&str, &Column)]) -> Result<()> {
     write_with_metadata(path, columns, std::collections::HashMap::new())
@@ -369,9 +392,18 @@ pub fn write_with_metadata(
     }
     let tmp = path.with_extension("parquet.tmp");
     let file = std::fs::File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?;
-    let props = parquet::file::properties::WriterProperties::builder()
-        .set_compression(parquet::basic::Compression::SNAPPY)
-        .build();
+    let mut props = parquet::file::properties::WriterProperties::builder()
+        .set_compression(parquet::basic::Compression::SNAPPY);
+    if columns.iter().any(|(_, c)| matches!(c, Column::Bytes(_))) {
+        // Images: row groups of 100 rows as Hugging Face `datasets` writes image datasets, and
+        // pages of a few rows, so that a reader with the page index reads a few images for one
+        // (`crate::lazy_images`) rather than a whole column chunk.
+        props = props
+            .set_max_row_group_row_count(Some(IMAGE_ROWS_PER_GROUP))
+            .set_write_batch_size(IMAGE_ROWS_PER_PAGE)
+            .set_data_page_row_count_limit(IMAGE_ROWS_PER_PAGE);
+    }
+    let props = props.build();
     let mut writer =
         ArrowWriter::try_new(file, schema, Some(props)).map_err(|e| err(e.to_string()))?;
     writer.write(&batch).map_err(|e| err(e.to_string()))?;

@@ -217,11 +217,16 @@ pub struct DataSection {
     pub max_cot_tokens: usize,
     #[serde(default = "two")]
     pub workers: usize,
+    /// MiB of decoded camera frames kept in memory between batches (least recently used leave
+    /// first): a dataset whose frames fit is decoded once, in its first epoch. 0 = off.
+    #[serde(default)]
+    pub frame_cache_mb: usize,
     /// Compute the frozen teacher's features of every frame once, store them in a file and
     /// memory-map it for the steps after, instead of running the teacher (and decoding its
     /// camera) at every step. Sound because the teacher reads the recorded frames as they are:
     /// the image transforms change only what the VLM sees and nothing is randomly augmented. A
-    /// cache made by another teacher, feature shape or dataset version is rebuilt, not used.
+    /// cache made by another teacher, teacher code version, feature shape or dataset version is
+    /// rebuilt, not used.
     /// Default true; no effect without `model.teacher`.
     #[serde(default = "yes")]
     pub teacher_cache: bool,

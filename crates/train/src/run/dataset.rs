@@ -38,8 +38,9 @@ impl RunData {
         write: bool,
     ) -> Result<Self> {
         let out = &cfg.output.dir;
-        let ds = LeRobotDataset::open(&cfg.data.dataset)
+        let mut ds = LeRobotDataset::open(&cfg.data.dataset)
             .map_err(|e| TrainError::input(e.to_string()))?;
+        ds.set_frame_cache(cfg.data.frame_cache_mb << 20);
         let pool = data::loader::task_pool(&ds, &cfg.data.task_repeats)
             .map_err(|e| TrainError::input(format!("data.task_repeats: {e}")))?;
         let epoch_samples = pool.as_ref().map_or(ds.len(), Vec::len);
