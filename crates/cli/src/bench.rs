@@ -81,12 +81,16 @@ fn vlm(args: &VlmArgs) -> Result<()> {
     let device = parse_device(&args.device)?;
     let kind = parse_dtype(&args.dtype)?;
     tch::set_num_threads(args.timing.threads);
-    tch::manual_seed(0);
     let cfg = presets::qwen3_vl(&args.preset)?;
     let mut vs = tch::nn::VarStore::new(device);
     vs.set_kind(kind);
-    let model = Qwen3Vl::new(vs.root(), &cfg)?;
-    let mut inputs = synthetic_prompt(&cfg, [1, 14, 14], args.text_tokens, device)?;
+    let (model, mut inputs) = {
+        // random weights and prompt, the same on every run
+        let _rng = policy::rng::seed_global(0);
+        let model = Qwen3Vl::new(vs.root(), &cfg)?;
+        let inputs = synthetic_prompt(&cfg, [1, 14, 14], args.text_tokens, device)?;
+        (model, inputs)
+    };
     inputs.pixel_values = inputs.pixel_values.map(|p| p.to_kind(kind));
     let seq_len = inputs.input_ids.size()[1];
     let _guard = tch::no_grad_guard();

@@ -51,12 +51,17 @@ pub fn run(args: &Args) -> Result<()> {
     let device = parse_device(&args.device)?;
     let kind = parse_dtype(&args.dtype)?;
     tch::set_num_threads(args.threads);
-    tch::manual_seed(0);
     let cfg = config(&args.preset)?;
     let mut vs = tch::nn::VarStore::new(device);
     vs.set_kind(kind);
-    let model = Da3Encoder::new(vs.root(), &cfg)?;
-    let pixels = tch::Tensor::randn([1, args.views, 3, args.height, args.width], (kind, device));
+    let (model, pixels) = {
+        // random weights and pixels, the same on every run
+        let _rng = policy::rng::seed_global(0);
+        let model = Da3Encoder::new(vs.root(), &cfg)?;
+        let pixels =
+            tch::Tensor::f_randn([1, args.views, 3, args.height, args.width], (kind, device))?;
+        (model, pixels)
+    };
     let layers = cfg.out_layers.clone();
     let _guard = tch::no_grad_guard();
     let shape = format!(

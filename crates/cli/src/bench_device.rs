@@ -49,8 +49,10 @@ fn policy(fixtures: &Path, device: Device, kind: Kind) -> Result<(DualCotPolicy,
     pc.visual_cot_heads = 2;
     pc.horizon = 4;
     pc.cameras = 1;
-    tch::manual_seed(0);
-    let mut p = DualCotPolicy::new(&vlm, PromptTokens::from_tokenizer(&tok)?, pc, device)?;
+    let mut p = {
+        let _rng = policy::rng::seed_global(0);
+        DualCotPolicy::new(&vlm, PromptTokens::from_tokenizer(&tok)?, pc, device)?
+    };
     p.load_vlm(&dir)?;
     p.vs.set_kind(kind);
     let aux = AuxDecoder::from_pretrained(&fixtures.join("qwen3_tiny"), device, kind)?;
@@ -124,8 +126,7 @@ fn compare(fixtures: &Path, device: Device, kind: Kind) -> Result<Parity> {
     dev.vs
         .copy(&cpu.vs)
         .context("copying the weights to the device")?;
-    tch::manual_seed(1);
-    let draws = cpu.flow_draws(&targets)?;
+    let draws = cpu.flow_draws(&targets, &mut policy::Rng::new(1))?;
     let (loss_cpu, g_cpu) = loss_and_grads(&cpu, &cpu_aux, &obs, &targets, &draws)?;
     let (loss_dev, g_dev) =
         loss_and_grads(&dev, &dev_aux, &obs, &targets, &draws.to_device(device)?)?;

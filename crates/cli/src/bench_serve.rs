@@ -12,7 +12,7 @@ use numeric::quantile::quantile_sorted;
 use runtime::loaded::LoadedPolicy;
 use serve::{
     ActionChunk, BackgroundServer, Client, Image, Observation, ObservationSchema, PolicyBackend,
-    Value,
+    SessionState, Value,
 };
 use std::path::PathBuf;
 use std::sync::{Arc, Barrier, Mutex};
@@ -70,11 +70,18 @@ impl PolicyBackend for Counting {
     fn max_batch(&self) -> usize {
         self.inner.max_batch()
     }
-    fn infer(&self, batch: &[Observation]) -> Result<Vec<ActionChunk>, String> {
+    fn open_session(&self) -> SessionState {
+        self.inner.open_session()
+    }
+    fn infer(
+        &self,
+        batch: &[Observation],
+        sessions: &[SessionState],
+    ) -> Result<Vec<ActionChunk>, String> {
         if let Ok(mut b) = self.batches.lock() {
             b.push(batch.len());
         }
-        self.inner.infer(batch)
+        self.inner.infer(batch, sessions)
     }
 }
 
@@ -277,6 +284,8 @@ fn overhead_pairs(
     let server = BackgroundServer::start(cfg, backend.clone())?;
     let mut client = Client::connect(&server.url(), None, Duration::from_secs(300))?;
     let batch = [obs.clone()];
+    // the in-process calls sample from a connection state of their own, as a client would
+    let sessions = [backend.open_session()];
     let pairs = args.requests.max(20);
     let result = std::thread::scope(|s| {
         s.spawn(|| -> Result<Overhead> {
@@ -290,7 +299,9 @@ fn overhead_pairs(
             for i in 0..args.warmup + pairs {
                 settle();
                 let t = Instant::now();
-                backend.infer(&batch).map_err(anyhow::Error::msg)?;
+                backend
+                    .infer(&batch, &sessions)
+                    .map_err(anyhow::Error::msg)?;
                 let l = t.elapsed().as_secs_f64() * 1e3;
                 settle();
                 let t = Instant::now();
@@ -358,6 +369,7 @@ pub fn run(args: &ServeBenchArgs) -> Result<()> {
         loaded,
         base.schema.clone(),
         args.max_batch,
+        None,
     ));
 
     let overhead = overhead_pairs(&base, &backend, &obs, &request, args)?;

@@ -182,7 +182,7 @@ pub fn run(args: &TrainBenchArgs) -> Result<()> {
                     args.config.display()
                 );
             }
-            let summary = train::run::run(&cfg, false, device, false)?;
+            let summary = train::run::run(&cfg, train::run::Start::New, device, false)?;
             if let Some(c) = summary.teacher_cache.filter(|c| c.built.is_some()) {
                 cache_build = Some(c);
             }

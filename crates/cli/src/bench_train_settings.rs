@@ -123,7 +123,7 @@ pub fn child(
         assumed: (224, 224),
     };
     let plan = train::memory_plan::plan(&train::memory_plan::resolve(cfg, frames, None, 1)?);
-    let summary = train::run::run(cfg, false, device, false)?;
+    let summary = train::run::run(cfg, train::run::Start::New, device, false)?;
     let memory = summary
         .memory
         .context("this platform does not report the process's memory (/proc/self/status)")?;

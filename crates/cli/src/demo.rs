@@ -16,11 +16,11 @@ pub struct DemoArgs {
     /// Where the demo writes its dataset, runs and reports.
     #[arg(long, default_value = "runs/demo")]
     pub out: PathBuf,
-    /// Expert demonstrations per task.
-    #[arg(long, default_value_t = 20)]
+    /// Expert demonstrations per task (initial states 0..N; the evaluation starts after them).
+    #[arg(long, default_value_t = sim::eval::protocol::DEMONSTRATIONS_PER_TASK)]
     pub episodes_per_task: usize,
     /// Camera image side in pixels (recording, training and evaluation).
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = sim::eval::protocol::RESOLUTION)]
     pub resolution: u32,
     /// Training steps per variant: the most `cot = both` takes within `--minutes`, exactly this
     /// many with `--minutes 0`.
@@ -33,12 +33,12 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 20.0)]
     pub minutes: f64,
     /// Evaluation episodes per task.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = sim::eval::protocol::EPISODES_PER_TASK)]
     pub eval_episodes: usize,
     /// Actions executed from each predicted chunk (8) before the policy is queried again.
     /// Every 2 actions the policy corrects its own misses twice as often as at 4
     /// (docs/experiments/evaluation.md), at twice the queries.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = sim::eval::protocol::REPLAN)]
     pub replan: usize,
     /// Temporal ensembling of the overlapping chunks at evaluation (`sim eval --ensemble`):
     /// each executed action is the mean of every chunk's prediction for that step, weighted
@@ -92,8 +92,8 @@ pub struct DemoArgs {
 }
 
 /// Evaluation episodes run in lockstep, one batched forward pass per query: a whole suite at
-/// the default 5 episodes per task (30–35 episodes).
-const EVAL_BATCH: usize = 64;
+/// the default 5 episodes per task (30–35 episodes); `sim eval`'s default too.
+const EVAL_BATCH: usize = sim::eval::protocol::BATCH;
 
 /// Minutes the budget keeps for what follows training: evaluating the policy, the expert and a
 /// random policy took 1.6 min on the slowest machine timed (docs/experiments/timing.md).
@@ -142,13 +142,6 @@ struct SuiteRate {
     episodes: usize,
 }
 
-impl SuiteRate {
-    /// The 95 % Wilson interval of the rate.
-    fn interval(&self) -> (f64, f64) {
-        sim::wilson_interval(self.solved, self.episodes, sim::Z_95)
-    }
-}
-
 impl Rates {
     fn of(report: &sim::EvalReport) -> Self {
         Rates {
@@ -183,10 +176,17 @@ impl Rates {
     }
 }
 
-/// A recorded dataset is reused only when this simulator recorded it with the same options and
-/// it still opens as a dataset.
-fn dataset_matches(demos: &Path, record: &crate::sim_record::RecordArgs) -> bool {
-    record.recorded_in(demos) && data::dataset::LeRobotDataset::open(demos).is_ok()
+/// Why the recorded dataset in `demos` cannot be reused (`None`: it can): this simulator must
+/// have recorded it with the same options, and it must still open as a dataset.
+fn why_not_reused(demos: &Path, record: &crate::sim_record::RecordArgs) -> Option<String> {
+    if !demos.join("meta/info.json").is_file() {
+        return Some("none recorded yet".into());
+    }
+    record.why_not_recorded_in(demos).or_else(|| {
+        data::dataset::LeRobotDataset::open(demos)
+            .err()
+            .map(|e| format!("it does not open: {e}"))
+    })
 }
 
 pub fn run(args: &DemoArgs) -> Result<()> {
@@ -225,15 +225,24 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         yaw_noise: args.yaw_noise.unwrap_or(defaults.yaw_noise),
         drift: args.drift.unwrap_or(defaults.drift),
         prefix_stays: args.prefix_stays,
+        overwrite: true,
         ..defaults
     };
-    if dataset_matches(&demos, &record) {
+    let stale = why_not_reused(&demos, &record);
+    if stale.is_none() {
         next(format!("reusing the demonstrations in {}", demos.display()));
     } else {
-        let _ = std::fs::remove_dir_all(&demos);
+        // another recording is replaced once the new one is complete; anything else in the
+        // demo's own directory (no meta/info.json: not a dataset) goes first
+        if !demos.join("meta/info.json").is_file() {
+            let _ = std::fs::remove_dir_all(&demos);
+        }
         next(format!(
-            "recording {} expert demonstrations per task at {}×{} px",
-            args.episodes_per_task, args.resolution, args.resolution
+            "recording {} expert demonstrations per task at {}×{} px ({})",
+            args.episodes_per_task,
+            args.resolution,
+            args.resolution,
+            stale.unwrap_or_default()
         ));
         crate::sim_record::run(&record)?;
     }
@@ -286,26 +295,10 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         }
         Ok(Some(left))
     };
-    // clears a variant's old checkpoints and gives its training's config overrides
-    let fresh_training = |mode: CotMode, minutes: Option<f64>, steps: u64| {
+    // a variant's training's config overrides; each trains anew into train-<variant>, whose
+    // earlier run (checkpoints, metrics, aux LM) it removes first (`Start::Overwrite`)
+    let fresh_training = |mode: CotMode, minutes: Option<f64>, steps: u64| -> Result<Vec<String>> {
         let name = mode_name(mode);
-        // an earlier demo's checkpoints would outlive a run that stops at fewer steps and be
-        // taken as this one's newest, and its metrics would be plotted with this run's (the
-        // teacher cache and aux LM beside them are reused)
-        let dir = args.out.join(format!("train-{name}"));
-        for old in [dir.join("checkpoints"), dir.join(train::run::METRICS_FILE)] {
-            let removed = if old.is_dir() {
-                std::fs::remove_dir_all(&old)
-            } else {
-                std::fs::remove_file(&old)
-            };
-            match removed {
-                Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
-                    return Err(anyhow::anyhow!("removing {}: {e}", old.display()))
-                }
-                _ => {}
-            }
-        }
         let mut o = vec![
             format!("data.dataset={}", demos.display()),
             format!(
@@ -354,7 +347,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                 &config_path,
                 &fresh_training(mode, minutes, steps)?,
             )?;
-            let summary = train::run::run(&cfg, false, device, !args.json)?;
+            let summary = train::run::run(&cfg, train::run::Start::Overwrite, device, !args.json)?;
             if mode == CotMode::Both {
                 steps = summary.steps;
             }
@@ -369,9 +362,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
                 args.eval_episodes
             ));
             let kind = cfg.optim.precision.compute_kind();
-            let mut trained = CheckpointPolicy::load(&cfg.output.dir, device, kind)?;
-            // seeded after loading, as `sim eval --policy` does, so the numbers reproduce
-            tch::manual_seed(eval.seed as i64);
+            // sampling from the evaluation's seed, as `sim eval --policy` does
+            let mut trained = CheckpointPolicy::load(&cfg.output.dir, device, kind, eval.seed)?;
             let report = sim::evaluate(&mut trained, &eval)?;
             sim::write_report(&report, &args.out.join(format!("report-{name}")))?;
             results.push((mode, Rates::of(&report)));
@@ -514,14 +506,7 @@ fn interval_table(rows: &[(&str, &Rates)]) -> String {
     for (label, r) in rows {
         s += &format!("| {label} |");
         for suite in &r.suites {
-            let (lo, hi) = suite.interval();
-            s += &format!(
-                " {}/{} ({:.1}–{:.1}) |",
-                suite.solved,
-                suite.episodes,
-                100.0 * lo,
-                100.0 * hi
-            );
+            s += &format!(" {} |", sim::interval_cell(suite.solved, suite.episodes));
         }
         s += "\n";
     }
@@ -549,31 +534,13 @@ fn header(rows: &[(&str, &Rates)], with_avg: bool) -> String {
 /// Whether a trained variant is above random on each suite: the one-sided Fisher exact test's
 /// p per suite, and the suites where it is below 0.05.
 fn versus_random(label: &str, r: &Rates, random: &Rates) -> String {
-    let mut ps = Vec::new();
-    let (mut above, mut not) = (Vec::new(), Vec::new());
-    for (suite, base) in r.suites.iter().zip(&random.suites) {
-        let p = sim::fisher_greater(suite.solved, suite.episodes, base.solved, base.episodes);
-        let shown = if p < 0.001 {
-            "< 0.001".to_string()
-        } else {
-            format!("{p:.3}")
-        };
-        ps.push(format!("{} {shown}", suite.name));
-        if p < 0.05 {
-            above.push(suite.name.as_str());
-        } else {
-            not.push(suite.name.as_str());
-        }
-    }
-    let verdict = match (above.is_empty(), not.is_empty()) {
-        (false, true) => "every suite".to_string(),
-        (true, _) => format!("none ({})", not.join(", ")),
-        (false, false) => format!("{}, not on {}", above.join(", "), not.join(", ")),
+    let counts = |r: &Rates| -> Vec<(String, usize, usize)> {
+        r.suites
+            .iter()
+            .map(|s| (s.name.clone(), s.solved, s.episodes))
+            .collect()
     };
-    format!(
-        "{label} against random, one-sided Fisher exact p: {}; above it at p < 0.05 on {verdict}",
-        ps.join(", ")
-    )
+    sim::versus_baseline(label, &counts(r), "random", &counts(random))
 }
 
 /// Where a suite's chains of sub-tasks break, in one line (the report has it per task).
@@ -624,7 +591,10 @@ fn variant_in_children(
         Ok(stdout)
     };
     let mut train = std::process::Command::new(exe);
-    train.args(["train", "--quiet", "--config"]).arg(config);
+    // a new run: an earlier demo's in the same directory is removed first
+    train
+        .args(["train", "--quiet", "--overwrite", "--config"])
+        .arg(config);
     for o in overrides {
         train.args(["--set", o]);
     }

@@ -143,3 +143,42 @@ fn run(cli: Cli) -> Result<()> {
         Command::Doctor(args) => doctor::run(&args),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sim_eval_defaults_are_the_demos_evaluation() {
+        let parse = |args: &[&str]| Cli::try_parse_from(args).unwrap().command;
+        let Command::Demo(demo) = parse(&["dualcot", "demo"]) else {
+            panic!("not the demo")
+        };
+        let Command::Sim {
+            cmd:
+                sim_cmd::SimCommand::Eval {
+                    episodes,
+                    seed,
+                    replan,
+                    ensemble,
+                    batch,
+                    res,
+                    max_steps,
+                    suite,
+                    ..
+                },
+        } = parse(&["dualcot", "sim", "eval"])
+        else {
+            panic!("not sim eval")
+        };
+        assert_eq!(episodes, demo.eval_episodes);
+        // the demo evaluates from the initial states after its demonstrations'
+        assert_eq!(seed, demo.seed + demo.episodes_per_task as u64);
+        assert_eq!(replan, demo.replan);
+        assert_eq!(ensemble, demo.ensemble);
+        assert_eq!(batch, sim::eval::protocol::BATCH);
+        assert_eq!(res, demo.resolution);
+        assert_eq!(max_steps, demo.eval_max_steps);
+        assert_eq!(suite, "all");
+    }
+}

@@ -1,11 +1,16 @@
 //! `dualcot serve --checkpoint DIR`: a trained checkpoint behind the openpi websocket protocol
 //! (and starVLA's envelope), so LIBERO / robot clients use it unchanged. The request layout
-//! comes from the checkpoint: one image key per camera it was trained on, its state key.
+//! comes from the checkpoint: one image key per camera it was trained on, its state key. Each
+//! connection samples from a generator of its own, so a client's chunks depend on its own
+//! requests and the server's seed only.
 
 use anyhow::{bail, Result};
+use policy::Rng;
 use runtime::loaded::{ActInput, LoadedPolicy};
 use runtime::schema::{client_key, InputSchema};
-use serve::{ActionChunk, Observation, ObservationSchema, PolicyBackend, ServerConfig};
+use serve::{
+    ActionChunk, Observation, ObservationSchema, PolicyBackend, ServerConfig, SessionState,
+};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
@@ -30,9 +35,11 @@ pub struct ServeArgs {
     /// weights are f32 whatever trained them).
     #[arg(long, default_value = "f32")]
     dtype: String,
-    /// Seed libtorch's generator (the flow-matching noise) once the policy is loaded: a client
-    /// that is the server's only one then gets the same chunks as `sim eval --policy DIR
-    /// --seed S` computes in-process. Without it the noise differs from run to run.
+    /// Seed every connection's sampling generator (the flow-matching noise): a connection's
+    /// k-th request gets the same noise whatever other clients send, and a client gets the
+    /// chunks `sim eval --policy DIR --seed S --batch 1` computes in-process (exactly, unless
+    /// its requests are batched with other clients', whose padding can move the last float
+    /// bits). Without it each connection's generator is seeded at random.
     #[arg(long)]
     seed: Option<u64>,
     /// Serve the trained camera DATASET_KEY under the request key CLIENT_KEY (repeatable).
@@ -43,23 +50,32 @@ pub struct ServeArgs {
 }
 
 /// The loaded policy as the server's backend: the server's worker hands it up to `max_batch`
-/// observations from concurrent clients, run as one batched forward pass.
+/// observations from concurrent clients, run as one batched forward pass, each observation's
+/// initial noise drawn from its own connection's generator.
 pub struct CheckpointBackend {
     policy: Mutex<LoadedPolicy>,
     schema: ObservationSchema,
     horizon: usize,
     action_dim: usize,
     max_batch: usize,
+    /// What every connection's generator is seeded with; `None`: each at random.
+    seed: Option<u64>,
 }
 
 impl CheckpointBackend {
-    pub fn new(loaded: LoadedPolicy, schema: ObservationSchema, max_batch: usize) -> Self {
+    pub fn new(
+        loaded: LoadedPolicy,
+        schema: ObservationSchema,
+        max_batch: usize,
+        seed: Option<u64>,
+    ) -> Self {
         Self {
             horizon: loaded.policy.config.horizon as usize,
             action_dim: loaded.policy.config.action_dim as usize,
             policy: Mutex::new(loaded),
             schema,
             max_batch,
+            seed,
         }
     }
 }
@@ -82,11 +98,39 @@ impl PolicyBackend for CheckpointBackend {
         self.max_batch
     }
 
-    fn infer(&self, batch: &[Observation]) -> Result<Vec<ActionChunk>, String> {
+    fn open_session(&self) -> SessionState {
+        SessionState::new(match self.seed {
+            Some(seed) => Rng::new(seed),
+            None => Rng::from_entropy(),
+        })
+    }
+
+    fn infer(
+        &self,
+        batch: &[Observation],
+        sessions: &[SessionState],
+    ) -> Result<Vec<ActionChunk>, String> {
         let policy = self
             .policy
             .lock()
             .map_err(|_| "policy lock poisoned".to_owned())?;
+        if sessions.len() != batch.len() {
+            return Err(format!(
+                "{} observations came with {} connection states",
+                batch.len(),
+                sessions.len()
+            ));
+        }
+        // every row's noise from its own connection's generator, drawn before anything else
+        // can fail: a connection's k-th observation always gets its generator's k-th draw
+        let rows = sessions
+            .iter()
+            .map(|s| {
+                s.with(|rng: &mut Rng| policy.noise(rng, 1))?
+                    .map_err(|e| e.to_string())
+            })
+            .collect::<Result<Vec<_>, String>>()?;
+        let noise = tch::Tensor::f_cat(&rows, 0).map_err(|e| e.to_string())?;
         let images = batch
             .iter()
             .map(|obs| {
@@ -114,7 +158,9 @@ impl PolicyBackend for CheckpointBackend {
                 state: obs.state.as_deref(),
             })
             .collect();
-        let chunks = policy.act_batch(&inputs).map_err(|e| e.to_string())?;
+        let chunks = policy
+            .act_batch_from(&inputs, &noise)
+            .map_err(|e| e.to_string())?;
         chunks
             .into_iter()
             .map(|chunk| {
@@ -149,10 +195,7 @@ pub fn run(args: &ServeArgs) -> Result<()> {
         cfg.schema.image_keys.join(", "),
         cfg.schema.state_key.as_deref().unwrap_or("none"),
     );
-    if let Some(seed) = args.seed {
-        tch::manual_seed(seed as i64);
-    }
-    let backend = CheckpointBackend::new(loaded, cfg.schema.clone(), args.max_batch);
+    let backend = CheckpointBackend::new(loaded, cfg.schema.clone(), args.max_batch, args.seed);
     serve::run(cfg, Arc::new(backend))?;
     Ok(())
 }

@@ -29,8 +29,8 @@ pub enum SimCommand {
         #[arg(long, conflicts_with = "server")]
         policy: Option<String>,
         /// Drive a served policy instead (`dualcot serve`, or any openpi-protocol server),
-        /// e.g. ws://127.0.0.1:8000. A fresh `dualcot serve --seed S` serving only this client
-        /// reproduces `--policy DIR --seed S` exactly.
+        /// e.g. ws://127.0.0.1:8000. A `dualcot serve --seed S` reproduces `--policy DIR --seed
+        /// S --batch 1` exactly: each connection samples from its own generator of S.
         #[arg(long)]
         server: Option<String>,
         /// Sent to the server as `Authorization: Api-Key <key>`.
@@ -42,14 +42,17 @@ pub enum SimCommand {
         /// A suite, a comma-separated list, or "all".
         #[arg(long, default_value = "all")]
         suite: String,
-        /// Episodes per task (1..=50).
-        #[arg(long, default_value_t = 10)]
+        /// Episodes per task (1..=50). The defaults of this and of --seed, --replan, --batch and
+        /// --res are the demo's evaluation protocol: `sim eval --policy <the demo's
+        /// train-both>` re-runs the demo's evaluation.
+        #[arg(long, default_value_t = sim::eval::protocol::EPISODES_PER_TASK)]
         episodes: usize,
-        /// Initial-state offset; also seeds a checkpoint policy's sampling noise.
-        #[arg(long, default_value_t = 0)]
+        /// Initial-state offset (episode e of a task starts from state (seed + e) mod 50; the
+        /// demo's demonstrations take 0..20); also seeds a checkpoint policy's sampling noise.
+        #[arg(long, default_value_t = sim::eval::protocol::SEED)]
         seed: u64,
         /// Actions executed from each chunk before the policy is queried again.
-        #[arg(long, default_value_t = 8)]
+        #[arg(long, default_value_t = sim::eval::protocol::REPLAN)]
         replan: usize,
         /// Temporal ensembling: execute the mean of every chunk's prediction for a step,
         /// weighted exp(-DECAY * age in steps), instead of the newest chunk alone (at 1 with
@@ -58,12 +61,18 @@ pub enum SimCommand {
         ensemble: Option<f32>,
         /// Consecutive episodes of a suite run in lockstep, their observations batched into
         /// one forward pass (checkpoint policies; the others run one at a time). Sampling
-        /// noise is drawn per batch, so only 1 reproduces a `--server` run exactly.
-        #[arg(long, default_value_t = 1)]
+        /// noise comes from one generator seeded by --seed, one row per observation in batch
+        /// order, so only 1 reproduces a `--server` run exactly.
+        #[arg(long, default_value_t = sim::eval::protocol::BATCH)]
         batch: usize,
         /// Image side in pixels for policies that look at images.
-        #[arg(long, default_value_t = 64)]
+        #[arg(long, default_value_t = sim::eval::protocol::RESOLUTION)]
         res: u32,
+        /// `random`: also evaluate the random policy on the same episodes and test the policy
+        /// against it in the report (one-sided Fisher exact, per suite), as the demo does;
+        /// `none`: do not.
+        #[arg(long, default_value = "random")]
+        baseline: String,
         /// Step budget of every episode (default: each suite's own).
         #[arg(long)]
         max_steps: Option<usize>,
@@ -136,6 +145,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             ensemble,
             batch,
             res,
+            baseline,
             max_steps,
             trace,
             trace_frames,
@@ -144,6 +154,7 @@ pub fn run(cmd: SimCommand) -> Result<()> {
             device,
             dtype,
         } => {
+            let report_policy_is_random = server.is_none() && policy.as_deref() == Some("random");
             let mut p: Box<dyn sim::Policy> = match (server, policy) {
                 (Some(url), _) => {
                     let timeout = std::time::Duration::try_from_secs_f64(server_timeout)
@@ -159,13 +170,13 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                     )?)
                 }
                 (None, Some(dir)) if std::path::Path::new(&dir).is_dir() => {
+                    // the generator `serve --seed` gives a connection: the same noise in both
                     let p = crate::sim_policy::CheckpointPolicy::load(
                         std::path::Path::new(&dir),
                         models::pipeline::parse_device(&device)?,
                         models::pipeline::parse_dtype(&dtype)?,
+                        seed,
                     )?;
-                    // after loading, as `serve --seed` does: the same noise in both
-                    tch::manual_seed(seed as i64);
                     Box::new(p)
                 }
                 (None, name) => sim::make_policy(name.as_deref().unwrap_or("expert"), seed)?,
@@ -194,12 +205,22 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 max_steps,
                 ..sim::EvalConfig::default()
             };
+            let baseline = match baseline.as_str() {
+                "none" => None,
+                // the random policy against itself says nothing
+                "random" if report_policy_is_random => None,
+                "random" => Some(sim::evaluate(
+                    sim::make_policy("random", seed)?.as_mut(),
+                    &cfg,
+                )?),
+                other => anyhow::bail!("--baseline {other}: random or none"),
+            };
             let report = sim::evaluate(p.as_mut(), &cfg)?;
             print!("{}", report.table());
             print!("\ngripper closings:\n{}", report.grasp_table());
             print!("\nagreement with the expert:\n{}", report.agreement_table());
             if let Some(dir) = out {
-                let files = sim::write_report(&report, &dir)
+                let files = sim::write_report_against(&report, baseline.as_ref(), &dir)
                     .with_context(|| format!("writing the report into {}", dir.display()))?;
                 for f in &files {
                     println!("wrote {}", f.display());

@@ -1,7 +1,10 @@
 //! A trained checkpoint as a policy of the embedded benchmark's evaluator: camera frames and
-//! proprio of the simulator in, the unnormalised action chunk out.
+//! proprio of the simulator in, the unnormalised action chunk out. Its sampling noise comes from
+//! one generator of its own, seeded by the evaluation's seed and drawn query after query (row
+//! after row in a batch), as a policy server's connection draws it for its client.
 
 use anyhow::Result;
+use policy::Rng;
 use runtime::loaded::{ActInput, LoadedPolicy};
 use sim::render::RgbImage as SimRgb;
 use sim::{Observation, Policy, SimError};
@@ -11,11 +14,14 @@ pub struct CheckpointPolicy {
     loaded: LoadedPolicy,
     /// The simulator's camera for each of the checkpoint's cameras, in order.
     cameras: Vec<SimCamera>,
+    /// Where every query's initial noise comes from.
+    rng: Rng,
 }
 
 impl CheckpointPolicy {
-    /// The checkpoint `dir` on `device`, computing in `kind`.
-    pub fn load(dir: &Path, device: tch::Device, kind: tch::Kind) -> Result<Self> {
+    /// The checkpoint `dir` on `device`, computing in `kind`, sampling from the generator of
+    /// `seed` (what `serve --seed` gives each connection).
+    pub fn load(dir: &Path, device: tch::Device, kind: tch::Kind, seed: u64) -> Result<Self> {
         let ckpt = runtime::checkpoint::resolve(dir)?;
         let loaded = LoadedPolicy::load_as(&ckpt, device, kind)?;
         let cameras = loaded
@@ -24,7 +30,11 @@ impl CheckpointPolicy {
             .iter()
             .map(|key| SimCamera::of_dataset_key(key))
             .collect::<Result<_>>()?;
-        Ok(Self { loaded, cameras })
+        Ok(Self {
+            loaded,
+            cameras,
+            rng: Rng::new(seed),
+        })
     }
 }
 
@@ -126,7 +136,7 @@ impl Policy for CheckpointPolicy {
             .collect();
         let chunks = self
             .loaded
-            .act_batch(&inputs)
+            .act_batch(&inputs, &mut self.rng)
             .map_err(|e| policy_error(&e.to_string()))?;
         Ok(chunks
             .iter()

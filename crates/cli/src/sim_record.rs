@@ -3,7 +3,8 @@
 //!
 //! Features: `observation.images.image` / `observation.images.wrist_image` (RGB, mp4 or PNG),
 //! `observation.images.depth` / `observation.images.wrist_depth` (millimetres as 16 bits packed
-//! into the red (high byte) and green (low byte) channels of a lossless PNG),
+//! into the red (high byte) and green (low byte) channels of a lossless PNG, with the camera's
+//! intrinsics in the feature's `info`),
 //! `observation.state` (8), `action` (7), `cot` (text).
 
 use anyhow::{Context, Result};
@@ -75,6 +76,10 @@ pub struct RecordArgs {
     /// same bytes for any number.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Replace a dataset already at --out; it stays there, whole, until the new one is
+    /// complete.
+    #[arg(long)]
+    pub overwrite: bool,
 }
 
 impl RecordArgs {
@@ -100,6 +105,7 @@ impl RecordArgs {
             prefix_stays: 0,
             video: false,
             threads: None,
+            overwrite: false,
         }
     }
 }
@@ -130,12 +136,36 @@ impl RecordArgs {
         })
     }
 
-    /// Whether `dir` holds a recording made with exactly these options by this simulator.
-    pub fn recorded_in(&self, dir: &std::path::Path) -> bool {
-        std::fs::read(dir.join(RECORDING_INFO))
-            .ok()
-            .and_then(|bytes| serde_json::from_slice::<serde_json::Value>(&bytes).ok())
-            .is_some_and(|info| info == self.recording_info())
+    /// Why `dir` does not hold a recording made with exactly these options by this simulator
+    /// (`None` when it does): no record of how it was made, or the options and versions that
+    /// differ.
+    pub fn why_not_recorded_in(&self, dir: &std::path::Path) -> Option<String> {
+        let path = dir.join(RECORDING_INFO);
+        let Ok(bytes) = std::fs::read(&path) else {
+            return Some(format!("no {}", path.display()));
+        };
+        let Ok(serde_json::Value::Object(then)) = serde_json::from_slice(&bytes) else {
+            return Some(format!("{} is not a JSON object", path.display()));
+        };
+        let serde_json::Value::Object(now) = self.recording_info() else {
+            return Some("no recording options".into());
+        };
+        let mut keys: Vec<&String> = then.keys().chain(now.keys()).collect();
+        keys.sort();
+        keys.dedup();
+        let null = serde_json::Value::Null;
+        let differ: Vec<String> = keys
+            .into_iter()
+            .filter(|k| then.get(*k) != now.get(*k))
+            .map(|k| {
+                format!(
+                    "{k} {} (now {})",
+                    then.get(k).unwrap_or(&null),
+                    now.get(k).unwrap_or(&null)
+                )
+            })
+            .collect();
+        (!differ.is_empty()).then(|| format!("recorded with {}", differ.join(", ")))
     }
 }
 
@@ -144,9 +174,18 @@ pub const WRIST: &str = "observation.images.wrist_image";
 pub const AGENT_DEPTH: &str = "observation.images.depth";
 pub const WRIST_DEPTH: &str = "observation.images.wrist_depth";
 
-/// Records expert episodes of `args.suite` (a name, a comma list or `all`) into a dataset.
+/// Records expert episodes of `args.suite` (a name, a comma list or `all`) into a dataset. It is
+/// written beside `args.out` and moved there when complete (`data::writer`): an error or a kill
+/// leaves what was there before.
 pub fn run(args: &RecordArgs) -> Result<()> {
     let suites = Suite::parse_list(&args.suite)?;
+    if args.out.join("meta/info.json").is_file() && !args.overwrite {
+        anyhow::bail!(
+            "{} already holds a dataset: pass --overwrite to replace it (it stays until the new \
+             recording is complete), or choose another --out",
+            args.out.display()
+        );
+    }
     let random_layouts = match args.random_layouts.trim() {
         "" => Vec::new(),
         list => Suite::parse_list(list).context("--random-layouts")?,
@@ -159,16 +198,23 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         info,
     };
     let rgb_dtype = if args.video { "video" } else { "image" };
-    let depth_info =
-        serde_json::json!({"depth.encoding": "uint16 millimetres, R = high byte, G = low byte"});
+    let depth_info = |fov_y_deg: f32| {
+        serde_json::json!({
+            "depth.encoding": "uint16 millimetres, R = high byte, G = low byte",
+            "depth.intrinsics": depth_intrinsics(fov_y_deg, args.resolution),
+        })
+    };
     let mut features = BTreeMap::new();
     features.insert(AGENT.to_owned(), camera(rgb_dtype, None));
     features.insert(WRIST.to_owned(), camera(rgb_dtype, None));
     features.insert(
         AGENT_DEPTH.to_owned(),
-        camera("image", Some(depth_info.clone())),
+        camera("image", Some(depth_info(sim::render::AGENT_FOV_Y_DEG))),
     );
-    features.insert(WRIST_DEPTH.to_owned(), camera("image", Some(depth_info)));
+    features.insert(
+        WRIST_DEPTH.to_owned(),
+        camera("image", Some(depth_info(sim::render::WRIST_FOV_Y_DEG))),
+    );
     let vector = |n: i64| Feature {
         dtype: "float32".into(),
         shape: vec![n],
@@ -191,8 +237,16 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         robot_type: Some("dualcot-tabletop".into()),
         video: args.video.then(data::video::EncodeOptions::default),
         episodes_per_file: 50,
+        replace: args.overwrite,
     };
     let mut writer = DatasetWriter::create(&args.out, features, opts)?;
+    for stale in writer.removed_partials() {
+        println!(
+            "removed {}, the partial recording of a process ({}) that no longer runs",
+            stale.path.display(),
+            stale.pid
+        );
+    }
     let record = RecordOptions {
         renderer: Renderer {
             width: args.resolution,
@@ -294,13 +348,11 @@ pub fn run(args: &RecordArgs) -> Result<()> {
         Ok(())
     })?;
     bar.finish_and_clear();
-    let info = writer.finish()?;
-    let info_path = args.out.join(RECORDING_INFO);
-    std::fs::write(
-        &info_path,
-        serde_json::to_string_pretty(&args.recording_info())?,
-    )
-    .with_context(|| format!("writing {}", info_path.display()))?;
+    // how it was recorded, inside the dataset before it is moved into place
+    let recording = serde_json::to_string_pretty(&args.recording_info())?;
+    let info = writer
+        .finish_with(&[(RECORDING_INFO, recording.as_bytes())])
+        .with_context(|| format!("finishing the dataset {}", args.out.display()))?;
     println!(
         "{}: {} episodes, {frames_total} frames, {} tasks ({failed} expert episodes did not succeed{})",
         args.out.display(),
@@ -339,6 +391,20 @@ fn rgb(img: &SimRgb) -> Result<image::RgbImage> {
         .context("rendered image has the wrong size")
 }
 
+/// The pinhole intrinsics of a square depth camera of `side` pixels, as a depth feature's
+/// `depth.intrinsics` (what the pointmap teacher reads): focal length and principal point in
+/// pixels, pixel centres at half-integers, the camera frame x right, y up, z forward, and the
+/// depth the z of the point a pixel sees.
+fn depth_intrinsics(fov_y_deg: f32, side: u32) -> serde_json::Value {
+    serde_json::json!({
+        "focal_px": sim::render::focal_px(fov_y_deg, side),
+        "cx": 0.5 * f64::from(side),
+        "cy": 0.5 * f64::from(side),
+        "fov_y_deg": fov_y_deg,
+        "frame": "x right, y up, z forward; pixel (i, j) at x = (i + 0.5 - cx) z / focal_px, y = (cy - j - 0.5) z / focal_px",
+    })
+}
+
 /// Depth in millimetres, 16 bits split over R (high) and G (low): lossless in PNG.
 fn packed_depth(depth: &DepthImage) -> Result<image::RgbImage> {
     let mm = depth.to_mm();
@@ -359,11 +425,14 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("dualcot-recinfo-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let args = RecordArgs::new(&dir, "all", 20, 64);
-        assert!(!args.recorded_in(&dir), "nothing recorded yet");
+        assert!(
+            args.why_not_recorded_in(&dir).is_some(),
+            "nothing recorded yet"
+        );
         std::fs::create_dir_all(dir.join("meta")).unwrap();
         let info = serde_json::to_string(&args.recording_info()).unwrap();
         std::fs::write(dir.join(RECORDING_INFO), &info).unwrap();
-        assert!(args.recorded_in(&dir));
+        assert!(args.why_not_recorded_in(&dir).is_none());
         for other in [
             RecordArgs {
                 yaw_noise: 0.0,
@@ -384,7 +453,11 @@ mod tests {
                 ..RecordArgs::new(&dir, "all", 20, 64)
             },
         ] {
-            assert!(!other.recorded_in(&dir), "{}", other.recording_info());
+            assert!(
+                other.why_not_recorded_in(&dir).is_some(),
+                "{}",
+                other.recording_info()
+            );
         }
         // a recording by another simulator version is not this one's
         let older = info.replace(
@@ -393,7 +466,18 @@ mod tests {
         );
         assert_ne!(older, info);
         std::fs::write(dir.join(RECORDING_INFO), older).unwrap();
-        assert!(!args.recorded_in(&dir));
+        assert!(args.why_not_recorded_in(&dir).is_some());
+        assert_eq!(
+            args.why_not_recorded_in(&dir).as_deref(),
+            Some(format!("recorded with sim_version 0 (now {})", sim::SIM_VERSION).as_str())
+        );
+        std::fs::write(dir.join(RECORDING_INFO), &info).unwrap();
+        assert_eq!(
+            RecordArgs::new(&dir, "all", 20, 96)
+                .why_not_recorded_in(&dir)
+                .as_deref(),
+            Some("recorded with resolution 64 (now 96)")
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -1,4 +1,4 @@
-//! `dualcot train --config run.toml [--set key=value ...] [--resume]`.
+//! `dualcot train --config run.toml [--set key=value ...] [--resume | --overwrite]`.
 
 use anyhow::Result;
 use models::pipeline::parse_device;
@@ -13,9 +13,14 @@ pub struct TrainArgs {
     /// Override a config value, e.g. --set optim.steps=100 --set data.dataset=/data/libero.
     #[arg(long = "set")]
     overrides: Vec<String>,
-    /// Continue from the newest checkpoint in the output directory.
-    #[arg(long)]
+    /// Continue the run in the output directory from its newest checkpoint (a directory
+    /// without a run starts one); the config may change only the keys a resume allows.
+    #[arg(long, conflicts_with = "overwrite")]
     resume: bool,
+    /// Remove the files of the run already in the output directory (its checkpoints, metrics,
+    /// plots, aux LM, config and normalisation; nothing else) and start a new run.
+    #[arg(long)]
+    overwrite: bool,
     #[arg(long, default_value = "cpu")]
     device: String,
     /// No progress bar (logs and CI).
@@ -106,7 +111,12 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         // rank 0 speaks for the job; the others write to stderr, and only on error
         silence_stdout()?;
     }
-    let summary = train::run::run_on(&cfg, args.resume, device, !args.quiet, dist)?;
+    let start = match (args.resume, args.overwrite) {
+        (true, _) => train::run::Start::Resume,
+        (_, true) => train::run::Start::Overwrite,
+        _ => train::run::Start::New,
+    };
+    let summary = train::run::run_on(&cfg, start, device, !args.quiet, dist)?;
     println!(
         "trained {} steps in {:.1} s, final loss {:.4}; checkpoint {}",
         summary.steps,

@@ -129,6 +129,53 @@ fn demo_ablation_smoke_prints_the_documented_json() {
     for mode in modes {
         assert!(out.join(format!("report-{mode}/report.md")).is_file());
     }
+    reevaluation_reproduces_the_demo(&stdout, &out);
+}
+
+/// `sim eval --policy <the demo's train-both>` with only the smoke run's non-default demo
+/// arguments (one demonstration and one evaluation episode per task, 6 steps) gives the rates
+/// the demo printed for cot = both: the rest of the protocol (initial states after the
+/// demonstrations, seed, replan, batch, resolution) is `sim eval`'s default.
+fn reevaluation_reproduces_the_demo(stdout: &str, out: &Path) {
+    let demo: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    let eval = common::dualcot()
+        .args(["sim", "eval", "--policy"])
+        .arg(out.join("train-both"))
+        .args([
+            "--episodes",
+            "1",
+            "--seed",
+            "1",
+            "--max-steps",
+            "6",
+            "--json",
+        ])
+        .arg("--out")
+        .arg(out.join("reeval"))
+        .output()
+        .unwrap();
+    assert!(
+        eval.status.success(),
+        "{}",
+        String::from_utf8_lossy(&eval.stderr)
+    );
+    let text = String::from_utf8_lossy(&eval.stdout);
+    let again: serde_json::Value = serde_json::from_str(text.lines().last().unwrap()).unwrap();
+    for suite in ["spatial", "object", "goal", "long"] {
+        let printed = demo["variants"]["both"]["suites"][suite].as_f64().unwrap();
+        let rerun = again["suites"][suite]["success_rate"].as_f64().unwrap();
+        assert!(
+            (printed - rerun).abs() < 1e-6,
+            "{suite}: the demo printed {printed}, sim eval gives {rerun}"
+        );
+    }
+    // its report carries the demo's intervals and its test against random
+    let report = std::fs::read_to_string(out.join("reeval/report.md")).unwrap();
+    assert!(report.contains("95 % interval (Wilson"), "{report}");
+    assert!(
+        report.contains("against `random`, one-sided Fisher exact p: spatial "),
+        "{report}"
+    );
 }
 
 #[test]

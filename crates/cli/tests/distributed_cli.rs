@@ -12,19 +12,13 @@ mod common;
 use common::{free_port, losses, repo, tmp};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
-use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
 const TOLERANCE: f64 = 1e-5;
 
 /// One recording shared by the tests of this file.
 fn dataset() -> &'static Path {
-    static DATA: OnceLock<PathBuf> = OnceLock::new();
-    DATA.get_or_init(|| {
-        let d = tmp("dist-demos");
-        common::record_goal_demos(&d);
-        d
-    })
+    common::goal_demos_once("dist-demos")
 }
 
 /// The training arguments of every run here: a constant learning rate after one warm-up step

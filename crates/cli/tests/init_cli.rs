@@ -45,7 +45,12 @@ fn init_checkpoints_load_and_act_for_both_schemas() {
             image::RgbImage::from_fn(side, side, |x, y| image::Rgb([x as u8, y as u8, shade]))
         });
         let chunk = loaded
-            .act(&images, "put the bowl on the plate", Some(&[0.1; 8]))
+            .act(
+                &images,
+                "put the bowl on the plate",
+                Some(&[0.1; 8]),
+                &mut policy::Rng::new(0),
+            )
             .unwrap();
         assert_eq!(chunk.len(), horizon, "{schema}: chunk length");
         assert!(chunk.iter().all(|a| a.len() == 7), "{schema}: 7-D actions");
@@ -114,7 +119,7 @@ fn an_init_checkpoint_runs_under_sim_eval_and_serve() {
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let md = std::fs::read_to_string(report.join("report.md")).unwrap();
-    assert!(md.contains("replan 8, 2 episodes per batch"), "{md}");
+    assert!(md.contains("replan 2, 2 episodes per batch"), "{md}");
     assert!(md.contains("| **goal** | all | (max 12 steps) |"), "{md}");
 
     let (mut server, port) = common::serve(&dir);
@@ -168,7 +173,12 @@ fn a_starvla_head_loaded_by_init_gives_the_reference_actions() {
     // and it acts end to end on the schema's cameras
     let img = image::RgbImage::from_pixel(64, 64, image::Rgb([10, 20, 30]));
     let chunk = loaded
-        .act(&[img.clone(), img], "go", Some(&[0.0; 6]))
+        .act(
+            &[img.clone(), img],
+            "go",
+            Some(&[0.0; 6]),
+            &mut policy::Rng::new(0),
+        )
         .unwrap();
     assert_eq!((chunk.len(), chunk[0].len()), (4, 5));
 

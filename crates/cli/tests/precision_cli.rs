@@ -150,7 +150,12 @@ fn a_bf16_mixed_checkpointed_run_trains_records_its_precision_and_serves_in_bf16
         .unwrap();
     let image = image::RgbImage::new(64, 64);
     let chunk = bf16
-        .act(&[image.clone(), image], "open the drawer", Some(&[0.0; 8]))
+        .act(
+            &[image.clone(), image],
+            "open the drawer",
+            Some(&[0.0; 8]),
+            &mut policy::Rng::new(0),
+        )
         .unwrap();
     assert_eq!(chunk.len(), 8);
     assert!(chunk.iter().flatten().all(|a| a.is_finite()));

@@ -166,12 +166,13 @@ fn the_loaded_policy_refuses_a_second_image() {
     let loaded = runtime::loaded::LoadedPolicy::load(&dir, tch::Device::Cpu).unwrap();
     let img = image::RgbImage::from_pixel(64, 64, image::Rgb([30, 60, 90]));
     let state = [0.0f32; 8];
+    let rng = &mut policy::Rng::new(0);
     let chunk = loaded
-        .act(std::slice::from_ref(&img), "go", Some(&state))
+        .act(std::slice::from_ref(&img), "go", Some(&state), rng)
         .unwrap();
     assert_eq!((chunk.len(), chunk[0].len()), (8, 7));
     let err = loaded
-        .act(&[img.clone(), img.clone()], "go", Some(&state))
+        .act(&[img.clone(), img.clone()], "go", Some(&state), rng)
         .unwrap_err()
         .to_string();
     assert!(
@@ -180,7 +181,7 @@ fn the_loaded_policy_refuses_a_second_image() {
         "{err}"
     );
     let err = loaded
-        .act(std::slice::from_ref(&img), "go", Some(&state[..5]))
+        .act(std::slice::from_ref(&img), "go", Some(&state[..5]), rng)
         .unwrap_err()
         .to_string();
     assert!(
@@ -188,7 +189,7 @@ fn the_loaded_policy_refuses_a_second_image() {
         "{err}"
     );
     let err = loaded
-        .act(std::slice::from_ref(&img), "go", None)
+        .act(std::slice::from_ref(&img), "go", None, rng)
         .unwrap_err()
         .to_string();
     assert!(

@@ -1,8 +1,9 @@
 //! `dualcot sim eval --server ws://...` against `dualcot serve` reproduces the in-process
 //! `sim eval --policy DIR` on the same checkpoint and seed exactly: the same success rates and
 //! episode lengths, and a bit-identical trace of every query (step, proprio, returned chunk).
-//! A server seeded differently gives a different trace, so the comparison can fail. And the
-//! batched forward the server runs for concurrent clients keeps samples independent.
+//! A server seeded differently gives a different trace, so the comparison can fail. A client's
+//! chunks do not depend on what other clients of the same server send, and the batched forward
+//! the server runs for concurrent clients keeps samples independent.
 
 mod common;
 
@@ -22,6 +23,9 @@ const EVAL: &[&str] = &[
     "2",
     "--max-steps",
     "24",
+    // one episode at a time, as a server client runs them
+    "--batch",
+    "1",
     "--json",
 ];
 
@@ -135,6 +139,97 @@ fn served_evaluation_matches_in_process_exactly() {
     assert_ne!(trace_other, trace_local);
 }
 
+/// One openpi request in the tiny checkpoint's layout: two 64×64 cameras of a `shade`
+/// pattern, the state, the instruction.
+fn request(shade: u8, state: f32, prompt: &str) -> serve::Value {
+    use serve::{NdArray, Value};
+    let image = |k: u8| {
+        let rgb = (0..64 * 64 * 3u32)
+            .map(|i| (i as u8).wrapping_mul(shade).wrapping_add(k))
+            .collect();
+        Value::NdArray(NdArray::from_u8(vec![64, 64, 3], rgb).unwrap())
+    };
+    Value::map([
+        ("observation/image", image(0)),
+        ("observation/wrist_image", image(90)),
+        (
+            "observation/state",
+            Value::NdArray(NdArray::from_f32(vec![8], &[state; 8]).unwrap()),
+        ),
+        ("prompt", Value::Str(prompt.into())),
+    ])
+}
+
+fn client(served: &Served) -> serve::Client {
+    let url = format!("ws://127.0.0.1:{}", served.1);
+    serve::Client::connect(&url, None, Duration::from_secs(120)).unwrap()
+}
+
+/// The chunk a client gets for `request`.
+fn chunk(client: &mut serve::Client, request: &serve::Value) -> Vec<f32> {
+    let reply = client.infer(request).unwrap();
+    client.actions(&reply).unwrap().actions
+}
+
+/// A seeded server samples each connection's noise from a generator of its own: client A's
+/// chunks for r1, r2 are the same, bit for bit, whether A is alone or client B's requests come
+/// before and between A's, and about the same when B's requests are batched with A's.
+#[test]
+fn a_clients_chunks_do_not_depend_on_other_clients() {
+    let ckpt = checkpoint();
+    let r1 = request(3, 0.1, "put the red block in the bowl");
+    let r2 = request(7, -0.2, "put the red block in the bowl");
+    let (q1, q2) = (
+        request(11, 0.5, "open"),
+        request(13, 0.3, "open the drawer"),
+    );
+
+    let alone = serve(&ckpt, 3);
+    let mut a = client(&alone);
+    let (a1, a2) = (chunk(&mut a, &r1), chunk(&mut a, &r2));
+    drop(a);
+    drop(alone);
+
+    let shared = serve(&ckpt, 3);
+    let mut b = client(&shared);
+    let b1 = chunk(&mut b, &q1);
+    let mut a = client(&shared);
+    let first = chunk(&mut a, &r1);
+    let b2 = chunk(&mut b, &q2);
+    // B's third request is A's first: it gets its generator's third draw, not A's first
+    let b3 = chunk(&mut b, &r1);
+    let second = chunk(&mut a, &r2);
+    assert_eq!(first, a1, "A's first chunk moved with B's requests");
+    assert_eq!(second, a2, "A's second chunk moved with B's requests");
+    assert_ne!(
+        b3, a1,
+        "the noise does not reach the chunk: the comparison is vacuous"
+    );
+    assert_ne!(b1, b2);
+    drop((a, b));
+    drop(shared);
+
+    // A and B at the same time, so their requests may share a batch: the same noise for A,
+    // and only the batch's padding can move the last bits
+    let together = serve(&ckpt, 3);
+    let (mut a, mut b) = (client(&together), client(&together));
+    let max_diff = |x: &[f32], y: &[f32]| {
+        x.iter()
+            .zip(y)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0f32, f32::max)
+    };
+    for (mine, want, theirs) in [(&r1, &a1, &q1), (&r2, &a2, &q2)] {
+        let (got, _) = std::thread::scope(|s| {
+            let other = s.spawn(|| chunk(&mut b, theirs));
+            (chunk(&mut a, mine), other.join().unwrap())
+        });
+        let d = max_diff(&got, want);
+        println!("A next to B: max |diff| {d:e}");
+        assert!(d < 1e-4, "A's chunk moved by {d} next to B's request");
+    }
+}
+
 #[test]
 fn no_server_is_a_clear_error() {
     let port = common::free_port();
@@ -164,8 +259,9 @@ fn no_server_is_a_clear_error() {
 }
 
 /// A sample's chunk in a batch does not depend on its batch-mates (padding to a longer prompt,
-/// other images and state), and a batch of one is exactly `act`. Noise is drawn per batch, so
-/// each comparison reseeds; the batch-mate changes the padded length, hence a float tolerance.
+/// other images and state), and a batch of one is exactly `act`. Each run draws its rows' noise
+/// from a generator of the same seed, row after row; the batch-mate changes the padded length,
+/// hence a float tolerance.
 #[test]
 fn batched_inference_keeps_samples_independent() {
     use runtime::loaded::{ActInput, LoadedPolicy};
@@ -197,10 +293,7 @@ fn batched_inference_keeps_samples_independent() {
         instruction: "open",
         state: Some(&sc),
     };
-    let run = |batch: &[ActInput]| {
-        tch::manual_seed(11);
-        policy.act_batch(batch).unwrap()
-    };
+    let run = |batch: &[ActInput]| policy.act_batch(batch, &mut policy::Rng::new(11)).unwrap();
     let with_b = run(&[a, b]);
     let with_c = run(&[
         ActInput {
@@ -226,9 +319,13 @@ fn batched_inference_keeps_samples_independent() {
     // the batch-mates themselves differ, so the comparison above is not vacuous
     assert_ne!(with_b[1], with_c[1]);
 
-    tch::manual_seed(11);
     let single = policy
-        .act(&fa, "put the red block in the bowl", Some(&sa))
+        .act(
+            &fa,
+            "put the red block in the bowl",
+            Some(&sa),
+            &mut policy::Rng::new(11),
+        )
         .unwrap();
     let one = run(&[ActInput {
         images: &fa,

@@ -218,7 +218,7 @@ fn teacher_cache_on_and_off_give_the_same_losses() {
         let cfg =
             train::config::TrainConfig::load(&common::repo().join("configs/sim_tiny.toml"), &sets)
                 .unwrap();
-        let summary = train::run::run(&cfg, false, Device::Cpu, false).unwrap();
+        let summary = train::run::run(&cfg, train::run::Start::New, Device::Cpu, false).unwrap();
         let terms: Vec<(f64, f64)> =
             train::metrics::MetricsLog::read(&out.join(train::run::METRICS_FILE))
                 .unwrap()

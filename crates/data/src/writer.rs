@@ -1,7 +1,13 @@
 //! Writing a LeRobot v3.0 dataset: many episodes per data/video file, `meta/info.json`,
 //! `meta/tasks.parquet`, `meta/episodes/chunk-000/file-NNN.parquet`, `meta/stats.json` with
 //! q01/q99. Camera features are either mp4 videos (LeRobot's AV1 defaults) or PNG bytes in the
-//! data parquet. Every file is written under a temporary name and renamed.
+//! data parquet. The whole dataset is written into a partial directory beside the target and
+//! moved into place when [`DatasetWriter::finish`] completes it ([`staging`]), so an error or a
+//! killed process leaves the previous dataset (or none) at the target, never a part of one.
+
+mod staging;
+
+pub use staging::RemovedPartial;
 
 use crate::meta::{format_path, Feature, Info};
 use crate::normalize::FeatureStats;
@@ -31,6 +37,10 @@ pub struct WriterOptions {
     pub video: Option<EncodeOptions>,
     /// Episodes per data/video file before starting the next file.
     pub episodes_per_file: usize,
+    /// Replace a LeRobot dataset already at the target (a directory with `meta/info.json`)
+    /// when the new one is complete; without it such a target is an error. A directory that
+    /// holds anything but a dataset is never replaced.
+    pub replace: bool,
 }
 
 impl Default for WriterOptions {
@@ -40,6 +50,7 @@ impl Default for WriterOptions {
             robot_type: None,
             video: Some(EncodeOptions::default()),
             episodes_per_file: 50,
+            replace: false,
         }
     }
 }
@@ -55,6 +66,9 @@ struct EpisodeRecord {
 }
 
 pub struct DatasetWriter {
+    /// The partial directory the files are written into, moved to the target by `finish`.
+    staged: staging::Staged,
+    /// `staged`'s path.
     root: PathBuf,
     /// user features (vectors, cameras, texts), without the standard index columns
     features: BTreeMap<String, Feature>,
@@ -69,25 +83,17 @@ pub struct DatasetWriter {
 }
 
 impl DatasetWriter {
-    /// Starts a dataset in `root`, which must not exist or be empty. `features` are the
-    /// dataset's own features: `float32` vectors, `image`/`video` cameras (shape [H, W, 3]) and
-    /// `string` columns.
+    /// Starts a dataset to be written at `root`, which must not exist, be empty, or (with
+    /// [`WriterOptions::replace`]) hold a LeRobot dataset, replaced when this one is finished.
+    /// `features` are the dataset's own features: `float32` vectors, `image`/`video` cameras
+    /// (shape [H, W, 3]) and `string` columns. Partial directories that killed writers of
+    /// `root` left are removed ([`Self::removed_partials`]).
     pub fn create(
         root: &Path,
         features: BTreeMap<String, Feature>,
         opts: WriterOptions,
     ) -> Result<Self> {
-        if root.exists()
-            && std::fs::read_dir(root)
-                .map_err(|e| DataError::io(root, e))?
-                .next()
-                .is_some()
-        {
-            return Err(DataError::format(
-                root,
-                "output directory exists and is not empty",
-            ));
-        }
+        check_target(root, opts.replace)?;
         for (key, f) in &features {
             let ok = match f.dtype.as_str() {
                 "float32" | "string" => true,
@@ -106,9 +112,10 @@ impl DatasetWriter {
                 )));
             }
         }
-        std::fs::create_dir_all(root).map_err(|e| DataError::io(root, e))?;
+        let staged = staging::Staged::begin(root)?;
         Ok(Self {
-            root: root.to_owned(),
+            root: staged.path().to_owned(),
+            staged,
             features,
             opts,
             tasks: Vec::new(),
@@ -118,6 +125,11 @@ impl DatasetWriter {
             total_frames: 0,
             stats_rows: BTreeMap::new(),
         })
+    }
+
+    /// The partial directories of killed writers of this target that [`Self::create`] removed.
+    pub fn removed_partials(&self) -> &[RemovedPartial] {
+        self.staged.removed()
     }
 
     /// Appends one episode; every frame must carry every feature with its declared shape.
@@ -307,8 +319,15 @@ impl DatasetWriter {
         Ok(())
     }
 
-    /// Writes the remaining files and the metadata; returns the info.json written.
-    pub fn finish(mut self) -> Result<Info> {
+    /// Writes the remaining files and the metadata, and moves the dataset to its target;
+    /// returns the info.json written.
+    pub fn finish(self) -> Result<Info> {
+        self.finish_with(&[])
+    }
+
+    /// As [`Self::finish`], with more files (path relative to the dataset root, bytes) written
+    /// into the dataset before it is moved into place, e.g. a record of how it was made.
+    pub fn finish_with(mut self, extra: &[(&str, &[u8])]) -> Result<Info> {
         self.flush()?;
         let meta = self.root.join("meta");
         // tasks: LeRobot reads this with pandas and expects the task text as the index
@@ -396,6 +415,23 @@ impl DatasetWriter {
             &meta.join("info.json"),
             &serde_json::to_value(&info).map_err(|e| DataError::input(e.to_string()))?,
         )?;
+        for (rel, bytes) in extra {
+            let rel = Path::new(rel);
+            if rel.is_absolute()
+                || rel
+                    .components()
+                    .any(|c| !matches!(c, std::path::Component::Normal(_)))
+            {
+                return Err(DataError::input(format!(
+                    "extra dataset file `{}` is not a path inside the dataset",
+                    rel.display()
+                )));
+            }
+            models::checkpoint::write_atomic(&self.root.join(rel), bytes)?;
+        }
+        // the target as `create` found it, or the commit would replace what it must not
+        check_target(self.staged.target(), self.opts.replace)?;
+        self.staged.commit()?;
         Ok(info)
     }
 
@@ -457,6 +493,30 @@ impl DatasetWriter {
             extra,
         }
     }
+}
+
+/// Whether a dataset may be written at `root`: a missing or empty directory, or with `replace`
+/// one holding a LeRobot dataset (`meta/info.json`).
+fn check_target(root: &Path, replace: bool) -> Result<()> {
+    if !root.exists() {
+        return Ok(());
+    }
+    let not_empty = std::fs::read_dir(root)
+        .map_err(|e| DataError::io(root, e))?
+        .next()
+        .is_some();
+    let dataset = root.join("meta/info.json").is_file();
+    if not_empty && !(dataset && replace) {
+        return Err(DataError::format(
+            root,
+            if dataset {
+                "a dataset is already there, and replacing it was not asked for"
+            } else {
+                "output directory exists and is not empty (and holds no dataset to replace)"
+            },
+        ));
+    }
+    Ok(())
 }
 
 /// The `pandas` schema metadata of a DataFrame whose index is the string column `index` and

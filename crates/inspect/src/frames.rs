@@ -16,7 +16,8 @@ use train::teacher::unpack_depth;
 pub struct FrameSchema {
     /// The dataset cameras the policy reads, in order.
     pub cameras: Vec<String>,
-    /// The depth camera of a simulator-depth teacher (`model.teacher.kind = "depth"`).
+    /// The depth camera of a simulator-depth teacher (`model.teacher.kind` `depth` or
+    /// `pointmap`).
     pub depth_camera: Option<String>,
     pub cot_column: Option<String>,
 }
@@ -41,7 +42,8 @@ impl FrameSchema {
             });
         }
         let teacher = &config["train"]["model"]["teacher"];
-        let depth_camera = (teacher["kind"] == "depth")
+        // both simulator-depth teachers read a packed depth camera
+        let depth_camera = (teacher["kind"] == "depth" || teacher["kind"] == "pointmap")
             .then(|| teacher["camera"].as_str().map(str::to_owned))
             .flatten();
         Ok(Self {

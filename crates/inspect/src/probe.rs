@@ -192,8 +192,9 @@ pub struct DepthProbe {
 }
 
 impl DepthProbe {
-    /// A probe with fresh weights (seed with `tch::manual_seed` first) and neutral
-    /// standardisation and baselines; [`train_probe`] sets them from the data.
+    /// A probe with fresh weights (libtorch's draws: seed them with
+    /// [`policy::rng::seed_global`] first) and neutral standardisation and baselines;
+    /// [`train_probe`] sets them from the data.
     pub fn new(config: ProbeConfig, device: Device) -> Result<Self> {
         config.validate()?;
         let vs = VarStore::new(device);
@@ -379,7 +380,9 @@ pub fn train_probe(
             "{total} frames leave none to fit the depth probe on"
         )));
     }
-    tch::manual_seed(tc.seed as i64);
+    // the batch order (randperm below) is libtorch's draws from the seed, whatever else runs in
+    // the process, while this guard lives
+    let _rng = policy::rng::seed_global(tc.seed as i64);
     let probe = DepthProbe::new(config, device)?;
     let load = |t: &Tensor| t.f_to_kind(Kind::Float)?.f_to_device(device);
     let (h_all, y_all, m_all) = (load(&set.h_vis)?, load(&set.depth)?, load(&set.valid)?);
@@ -550,8 +553,10 @@ mod tests {
     /// Depth that depends on the features: cell k is 1 + 0.2·k + 0.3·x_k (x the first four
     /// features), so cells differ in mean and vary with the features.
     fn synthetic(n: i64, seed: i64) -> ProbeSet {
-        tch::manual_seed(seed);
-        let h = Tensor::randn([n, 4, 8], (Kind::Float, Device::Cpu));
+        let h = {
+            let _rng = policy::rng::seed_global(seed);
+            Tensor::randn([n, 4, 8], (Kind::Float, Device::Cpu))
+        };
         let x = h.reshape([n, 32]).narrow(1, 0, 4);
         let offset = Tensor::from_slice(&[1.0f32, 1.2, 1.4, 1.6]);
         let depth = (x * 0.3 + offset).reshape([n, 2, 2]);

@@ -24,6 +24,7 @@
 //! them at every step. Parameter names are starVLA's checkpoint keys without its `action_model.`
 //! prefix (`model.transformer_blocks.0.attn1.to_q`, `action_encoder.layer1`, `future_tokens`, ...).
 
+use crate::rng::Rng;
 use crate::{PolicyError, Result};
 use models::nn::{attend, weight_init, Activation, LayerNorm, Linear};
 use tch::nn::{Init, Path};
@@ -869,28 +870,37 @@ impl ActionHead {
         self.state_dim.map_or(0, |_| 1) + self.cfg.future_tokens + horizon
     }
 
-    /// Keep masks of one training forward of `rows` chunks of `horizon`, drawn from libtorch's
-    /// generator on the head's device; `None` when the head has no dropout.
-    pub fn draw_dropout(&self, rows: i64, horizon: i64) -> Result<Option<DropoutMasks>> {
+    /// Keep masks of one training forward of `rows` chunks of `horizon`, drawn from `rng` and
+    /// placed on the head's device; `None` (nothing drawn) when the head has no dropout. Per
+    /// block, in order: the attention output's, its final one, the feed-forward's hidden one,
+    /// its final one.
+    pub fn draw_dropout(
+        &self,
+        rows: i64,
+        horizon: i64,
+        rng: &mut Rng,
+    ) -> Result<Option<DropoutMasks>> {
         let p = self.cfg.dropout;
         if p == 0.0 {
             return Ok(None);
         }
         let (w, len) = (self.cfg.width(), self.sequence_len(horizon));
-        let opts = (Kind::Float, self.device());
-        let keep = |width: i64| -> Result<Tensor> {
-            Ok(Tensor::f_rand([rows, len, width], opts)?.f_ge(p)?)
+        let device = self.device();
+        let mut keep = |width: i64| -> Result<Tensor> {
+            Ok(rng.keep_mask(&[rows, len, width], p)?.f_to_device(device)?)
         };
-        let final_keep = |width: i64| -> Result<Option<Tensor>> {
-            self.cfg.final_dropout.then(|| keep(width)).transpose()
-        };
+        let final_dropout = self.cfg.final_dropout;
         let blocks = (0..self.blocks.len())
             .map(|_| {
+                let attn_out = keep(w)?;
+                let attn_final = final_dropout.then(|| keep(w)).transpose()?;
+                let ff_hidden = keep(4 * w)?;
+                let ff_final = final_dropout.then(|| keep(w)).transpose()?;
                 Ok(BlockMasks {
-                    attn_out: keep(w)?,
-                    attn_final: final_keep(w)?,
-                    ff_hidden: keep(4 * w)?,
-                    ff_final: final_keep(w)?,
+                    attn_out,
+                    attn_final,
+                    ff_hidden,
+                    ff_final,
                 })
             })
             .collect::<Result<_>>()?;

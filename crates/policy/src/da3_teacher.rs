@@ -51,6 +51,11 @@ pub struct Da3Teacher {
 }
 
 impl Da3Teacher {
+    /// The version of what this teacher computes from an image with given weights (the
+    /// preprocessing, the encoder, the layers read): raised whenever a change to this code
+    /// gives other features, so caches of the old ones are rebuilt.
+    pub const OUTPUT_VERSION: u64 = 1;
+
     pub fn load(cfg: &Da3TeacherConfig, device: Device) -> Result<Self> {
         let (vs, encoder) = Da3Encoder::from_pretrained(&cfg.checkpoint, device, cfg.kind)?;
         Self::from_encoder(encoder, vs, cfg, device)

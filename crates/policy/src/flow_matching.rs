@@ -6,12 +6,13 @@
 //! - Loss: `‖v_θ(a_t, t) − u‖²` averaged over the real (unmasked) steps and action dims.
 //! - Sampling: K Euler steps from `a_0`: `a ← a + v_θ(a, t_k)/K`, `t_k = k/K`.
 //!
-//! All randomness comes from libtorch's generator, so `tch::manual_seed` makes it reproducible.
-//! Training can draw it up front ([`FlowDraws`]: noise, times and the head's dropout masks) so
-//! that micro-batches computed on several threads at once still get the numbers a sequential
-//! run would have drawn.
+//! All randomness comes from the caller's [`Rng`] (see [`crate::rng`]), drawn on the CPU and
+//! moved to the head's device. Training draws it up front ([`FlowDraws`]: noise, then times,
+//! then the head's dropout masks) so that micro-batches computed on several threads at once
+//! still get the numbers a sequential run would have drawn.
 
 use crate::action_head::{ActionHead, DitContext, DropoutMasks};
+use crate::rng::Rng;
 use crate::{PolicyError, Result};
 use tch::{Device, Kind, Tensor};
 
@@ -19,16 +20,19 @@ use tch::{Device, Kind, Tensor};
 const NOISE_S: f64 = 0.999;
 const BETA_ALPHA: f64 = 1.5;
 
-/// `batch` training times `[B]` (f32) in [0, 1]: `(0.999 − X)/0.999`, `X ~ Beta(1.5, 1)`.
-pub fn sample_time(batch: i64, device: Device) -> Result<Tensor> {
+/// `batch` training times `[B]` (f32) in [0, 1] on `device`: `(0.999 − X)/0.999`,
+/// `X ~ Beta(1.5, 1)`, from `batch` uniforms of `rng`.
+pub fn sample_time(rng: &mut Rng, batch: i64, device: Device) -> Result<Tensor> {
     if batch < 1 {
         return Err(PolicyError::input(format!(
             "time batch must be at least 1, got {batch}"
         )));
     }
     // Beta(α, 1) has CDF x^α, so U^(1/α) samples it by inversion.
-    let x =
-        Tensor::f_rand([batch], (Kind::Float, device))?.f_pow_tensor_scalar(1.0 / BETA_ALPHA)?;
+    let x = rng
+        .uniform(&[batch])?
+        .f_to_device(device)?
+        .f_pow_tensor_scalar(1.0 / BETA_ALPHA)?;
     Ok(x.f_neg()?
         .f_add_scalar(NOISE_S)?
         .f_div_scalar(NOISE_S)?
@@ -45,21 +49,27 @@ pub struct FlowDraws {
 }
 
 impl FlowDraws {
-    /// Draws from libtorch's generator on the head's device: the noise first, then the times,
-    /// then the dropout masks.
-    pub fn draw(head: &ActionHead, batch: i64, horizon: i64, repeats: i64) -> Result<Self> {
+    /// Draws from `rng`, placed on the head's device: the noise first, then the times, then
+    /// the dropout masks.
+    pub fn draw(
+        head: &ActionHead,
+        batch: i64,
+        horizon: i64,
+        repeats: i64,
+        rng: &mut Rng,
+    ) -> Result<Self> {
         if repeats < 1 {
             return Err(PolicyError::input(format!(
                 "noise repeats must be at least 1, got {repeats}"
             )));
         }
+        let rows = batch * repeats;
         let device = head.device();
-        let noise = Tensor::f_randn(
-            [batch * repeats, horizon, head.action_dim()],
-            (Kind::Float, device),
-        )?;
-        let t = sample_time(batch * repeats, device)?;
-        let dropout = head.draw_dropout(batch * repeats, horizon)?;
+        let noise = rng
+            .normal(&[rows, horizon, head.action_dim()])?
+            .f_to_device(device)?;
+        let t = sample_time(rng, rows, device)?;
+        let dropout = head.draw_dropout(rows, horizon, rng)?;
         Ok(Self { noise, t, dropout })
     }
 
@@ -79,7 +89,7 @@ impl FlowDraws {
 
 /// Flow-matching loss (scalar, f32) of `head` on action chunks `actions: [B, H, A]` with
 /// `action_mask: [B, H]` (nonzero = real step, 0 = past the episode end), drawing its noise and
-/// times here.
+/// times here from `rng`.
 ///
 /// `repeats = r ≥ 1` draws r independent (t, noise) pairs per sample, reusing the context tiled
 /// along the batch. Padded steps are zeroed before noising so their content cannot reach the real
@@ -91,10 +101,11 @@ pub fn flow_matching_loss(
     action_mask: &Tensor,
     state: Option<&Tensor>,
     repeats: i64,
+    rng: &mut Rng,
 ) -> Result<Tensor> {
     check_inputs(head, ctx, actions, action_mask, repeats)?;
     let s = actions.size();
-    let draws = FlowDraws::draw(head, s[0], s[1], repeats)?;
+    let draws = FlowDraws::draw(head, s[0], s[1], repeats, rng)?;
     flow_matching_loss_drawn(head, ctx, actions, action_mask, state, repeats, &draws)
 }
 
@@ -232,31 +243,43 @@ pub fn euler(
 }
 
 /// Samples action chunks `[B, horizon, action_dim]` with `steps` Euler steps (GR00T uses 4),
-/// reusing `ctx`'s keys/values at every step. Noise: one f32 `randn([B, horizon, action_dim])`
-/// on the head's device. Runs without autograd. The inputs are validated once and the terms
-/// that depend on t only are computed for all steps in one batch ([`ActionHead::euler_plan`]);
-/// the result equals the per-step [`ActionHead::velocity`] loop up to float rounding.
+/// reusing `ctx`'s keys/values at every step. Noise: [`initial_noise`] of `rng` for the B rows.
+/// Runs without autograd. The inputs are validated once and the terms that depend on t only
+/// are computed for all steps in one batch ([`ActionHead::euler_plan`]); the result equals the
+/// per-step [`ActionHead::velocity`] loop up to float rounding.
 pub fn sample_actions(
     head: &ActionHead,
     ctx: &DitContext,
     state: Option<&Tensor>,
     horizon: i64,
     steps: i64,
+    rng: &mut Rng,
 ) -> Result<Tensor> {
+    if steps < 1 {
+        return Err(PolicyError::input(format!(
+            "Euler needs at least 1 step, got {steps}"
+        )));
+    }
+    let a0 = initial_noise(head, rng, ctx.batch(), horizon)?;
+    sample_actions_from(head, ctx, state, &a0, steps)
+}
+
+/// The initial noise of sampling `rows` chunks of `horizon`: f32 standard normals
+/// `[rows, horizon, action_dim]` on the CPU, drawn row after row from `rng` (so `rows` chunks
+/// drawn at once equal `rows` draws of one).
+pub fn initial_noise(head: &ActionHead, rng: &mut Rng, rows: i64, horizon: i64) -> Result<Tensor> {
     let max = head.config().max_horizon;
     if horizon < 1 || horizon > max {
         return Err(PolicyError::input(format!(
             "horizon {horizon} out of range: must be in 1..={max} (max_horizon)"
         )));
     }
-    if steps < 1 {
+    if rows < 1 {
         return Err(PolicyError::input(format!(
-            "Euler needs at least 1 step, got {steps}"
+            "noise for {rows} rows: at least one is needed"
         )));
     }
-    let (batch, device) = (ctx.batch(), head.device());
-    let a0 = Tensor::f_randn([batch, horizon, head.action_dim()], (Kind::Float, device))?;
-    sample_actions_from(head, ctx, state, &a0, steps)
+    rng.normal(&[rows, horizon, head.action_dim()])
 }
 
 /// [`sample_actions`] from the given initial noise `a0: [B, horizon, action_dim]`.

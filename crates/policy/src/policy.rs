@@ -9,14 +9,17 @@
 
 use crate::action_head::{ActionHead, DitContext};
 use crate::config::PolicyConfig;
-use crate::flow_matching::{flow_matching_loss_drawn, sample_actions, FlowDraws};
+use crate::flow_matching::{
+    flow_matching_loss_drawn, initial_noise, sample_actions_from, FlowDraws,
+};
 use crate::linguistic_cot::{AuxDecoder, LinguisticCotHead};
+use crate::rng::Rng;
 use crate::sequence::{collate, gather_rows, layout, PromptTokens, SampleLayout, SequenceBatch};
 use crate::visual_cot::VisualCotHead;
 use crate::{PolicyError, Result};
 use models::qwen3_vl::{GridThw, Qwen3Vl, Qwen3VlConfig, VisionOutput, VlInputs};
 use std::path::Path;
-use tch::nn::{Init, VarStore};
+use tch::nn::VarStore;
 use tch::{Device, Kind, Tensor};
 
 pub const GROUP_VLM: usize = 0;
@@ -92,8 +95,9 @@ pub struct DualCotPolicy {
 }
 
 impl DualCotPolicy {
-    /// A policy with freshly initialised weights (seed with `tch::manual_seed` first); load a
-    /// VLM checkpoint into it with [`Self::load_vlm`].
+    /// A policy with freshly initialised weights, drawn from libtorch's generator (seed it
+    /// with [`crate::rng::seed_global`] first; under `models::nn::skip_init` they are zeros and
+    /// nothing is drawn); load a VLM checkpoint into it with [`Self::load_vlm`].
     pub fn new(
         vlm_config: &Qwen3VlConfig,
         tokens: PromptTokens,
@@ -118,10 +122,8 @@ impl DualCotPolicy {
         let d = vlm_config.text_config.hidden_size;
         let vlm = Qwen3Vl::new(vs.root().set_group(GROUP_VLM) / "vlm", vlm_config)?;
         let cot = vs.root().set_group(GROUP_COT) / "cot";
-        let query_init = Init::Randn {
-            mean: 0.,
-            stdev: 0.02,
-        };
+        // normal(0, 0.02), zeros under skip_init
+        let query_init = models::nn::weight_init();
         let (m, n) = config.query_counts();
         let q_vis = if m > 0 {
             Some(cot.f_var("q_vis", &[m as i64, d], query_init)?)
@@ -351,28 +353,35 @@ impl DualCotPolicy {
         Ok(Some(Tensor::f_stack(&rows, 0)?))
     }
 
-    /// The joint training loss of a batch. `aux` is required when the linguistic stream is on,
-    /// teacher features when the visual stream is on.
+    /// The joint training loss of a batch, its randomness drawn from `rng`. `aux` is required
+    /// when the linguistic stream is on, teacher features when the visual stream is on.
     pub fn loss(
         &self,
         obs: &[Observation],
         targets: &Targets,
         aux: Option<&AuxDecoder>,
+        rng: &mut Rng,
     ) -> Result<Losses> {
-        let draws = self.flow_draws(targets)?;
+        let draws = self.flow_draws(targets, rng)?;
         self.loss_drawn(obs, targets, aux, &draws)
     }
 
-    /// The flow-matching noise and times of a batch's loss (all of the loss's randomness),
-    /// drawn from libtorch's generator.
-    pub fn flow_draws(&self, targets: &Targets) -> Result<FlowDraws> {
+    /// The flow-matching noise, times and dropout masks of a batch's loss (all of the loss's
+    /// randomness), drawn from `rng`.
+    pub fn flow_draws(&self, targets: &Targets, rng: &mut Rng) -> Result<FlowDraws> {
         let s = targets.actions.size();
         if s.len() != 3 {
             return Err(PolicyError::input(format!(
                 "target actions have shape {s:?}, expected [batch, horizon, action_dim]"
             )));
         }
-        FlowDraws::draw(&self.head, s[0], s[1], self.config.repeated_diffusion_steps)
+        FlowDraws::draw(
+            &self.head,
+            s[0],
+            s[1],
+            self.config.repeated_diffusion_steps,
+            rng,
+        )
     }
 
     /// As [`Self::loss`], with the randomness drawn beforehand ([`Self::flow_draws`]): what lets
@@ -429,34 +438,62 @@ impl DualCotPolicy {
     }
 
     /// Action chunks `[B, H, A]` (normalised) for a batch of observations: one VLM forward,
-    /// K/V of H_vlm computed once, K Euler steps.
-    pub fn predict(&self, obs: &[Observation]) -> Result<Tensor> {
+    /// K/V of H_vlm computed once, K Euler steps from the initial noise of `rng` (its B rows in
+    /// order, [`Self::noise`]).
+    pub fn predict(&self, obs: &[Observation], rng: &mut Rng) -> Result<Tensor> {
+        let noise = self.noise(rng, obs.len() as i64)?;
+        self.predict_from(obs, &noise)
+    }
+
+    /// As [`Self::predict`], from the given initial noise `[B, H, A]` (one row per
+    /// observation, e.g. each drawn from its own client's generator).
+    pub fn predict_from(&self, obs: &[Observation], noise: &Tensor) -> Result<Tensor> {
         let _guard = tch::no_grad_guard();
         let enc = self.encode(obs)?;
-        self.act(&enc.h_vlm, Some(&enc.mask), obs)
+        self.act(&enc.h_vlm, Some(&enc.mask), obs, noise)
+    }
+
+    /// The initial noise of sampling `rows` chunks: `[rows, H, A]` standard normals from `rng`,
+    /// row after row, on the CPU.
+    pub fn noise(&self, rng: &mut Rng, rows: i64) -> Result<Tensor> {
+        initial_noise(&self.head, rng, rows, self.config.horizon)
     }
 
     /// The action-head stage of inference: the cross-attention K/V of `h_vlm` `[B, S, d]`
-    /// (mask `[B, S]`, nonzero = real token) once, then K Euler steps. [`Self::predict`] and
-    /// [`Self::predict_ar_cot`] end with it; `bench latency` times it on its own.
+    /// (mask `[B, S]`, nonzero = real token) once, then K Euler steps from `noise` `[B, H, A]`.
+    /// [`Self::predict`] and [`Self::predict_ar_cot`] end with it; `bench latency` times it on
+    /// its own.
     pub fn act(
         &self,
         h_vlm: &Tensor,
         mask: Option<&Tensor>,
         obs: &[Observation],
+        noise: &Tensor,
     ) -> Result<Tensor> {
         let _guard = tch::no_grad_guard();
+        let want = [
+            obs.len() as i64,
+            self.config.horizon,
+            self.config.action_dim,
+        ];
+        if noise.size() != want {
+            return Err(PolicyError::input(format!(
+                "initial noise has shape {:?}; {} observation(s) need {want:?}",
+                noise.size(),
+                obs.len()
+            )));
+        }
         let ctx = self.head.context(h_vlm, mask)?;
-        self.sample(&ctx, obs)
+        self.sample(&ctx, obs, noise)
     }
 
-    fn sample(&self, ctx: &DitContext, obs: &[Observation]) -> Result<Tensor> {
+    fn sample(&self, ctx: &DitContext, obs: &[Observation], noise: &Tensor) -> Result<Tensor> {
         let state = self.states(obs)?;
-        sample_actions(
+        sample_actions_from(
             &self.head,
             ctx,
             state.as_ref(),
-            self.config.horizon,
+            noise,
             self.config.euler_steps,
         )
     }
@@ -526,14 +563,20 @@ impl DualCotPolicy {
 
     /// The AR-CoT variant of Table 3 for one observation: the VLM first generates `cot_tokens`
     /// tokens of reasoning with a KV cache (no query tokens), then the action head conditions on
-    /// the whole sequence. Returns the chunk `[1, H, A]` and the generated ids.
+    /// the whole sequence, sampling from the initial noise of `rng`. Returns the chunk
+    /// `[1, H, A]` and the generated ids.
     pub fn predict_ar_cot(
         &self,
         obs: &Observation,
         cot_tokens: usize,
+        rng: &mut Rng,
     ) -> Result<(Tensor, Vec<i64>)> {
+        let noise = self.noise(rng, 1)?;
         let (hidden, ids) = self.generate_cot(obs, cot_tokens)?;
-        Ok((self.act(&hidden, None, std::slice::from_ref(obs))?, ids))
+        Ok((
+            self.act(&hidden, None, std::slice::from_ref(obs), &noise)?,
+            ids,
+        ))
     }
 
     /// The VLM stage of the AR-CoT variant: greedy generation of `cot_tokens` tokens with a KV

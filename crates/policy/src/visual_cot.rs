@@ -4,8 +4,8 @@
 //! L_vis = MSE(F̂, F).
 
 use crate::{PolicyError, Result};
-use models::nn::{self, Linear};
-use tch::nn::{Init, Path};
+use models::nn::{self, weight_init, Linear};
+use tch::nn::Path;
 use tch::{Kind, Reduction, Tensor};
 
 /// A frozen source of dense features for an image: Depth Anything 3, patchified simulator
@@ -45,14 +45,8 @@ impl VisualCotHead {
             ));
         }
         Ok(Self {
-            q_spatial: p.f_var(
-                "q_spatial",
-                &[patches, teacher_dim],
-                Init::Randn {
-                    mean: 0.,
-                    stdev: 0.02,
-                },
-            )?,
+            // normal(0, 0.02), zeros under skip_init
+            q_spatial: p.f_var("q_spatial", &[patches, teacher_dim], weight_init())?,
             k_proj: Linear::new(&p / "k_proj", vlm_dim, teacher_dim, true)?,
             v_proj: Linear::new(&p / "v_proj", vlm_dim, teacher_dim, true)?,
             o_proj: Linear::new(&p / "o_proj", teacher_dim, teacher_dim, true)?,
@@ -160,6 +154,11 @@ pub struct DepthPatchTeacher {
 }
 
 impl DepthPatchTeacher {
+    /// The version of what [`DepthPatchTeacher::features`] computes: raised whenever a change
+    /// to this code gives other features for the same depth map, so caches of the old ones
+    /// are rebuilt.
+    pub const OUTPUT_VERSION: u64 = 1;
+
     pub fn new(height: i64, width: i64, patch: i64) -> Result<Self> {
         if patch <= 0 || height % patch != 0 || width % patch != 0 {
             return Err(PolicyError::config(

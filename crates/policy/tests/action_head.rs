@@ -3,7 +3,7 @@
 
 use policy::action_head::{ActionHead, DitConfig};
 use policy::flow_matching::{euler, flow_matching_loss, sample_actions, sample_time};
-use policy::PolicyError;
+use policy::{PolicyError, Rng};
 use std::sync::{Mutex, MutexGuard};
 use std::time::Instant;
 use tch::nn::{self, OptimizerConfig};
@@ -209,13 +209,11 @@ fn sampler_with_cache_matches_uncached_sampler() {
     let state = Tensor::randn([b, sd], F32);
     let ctx = head.context(&h_vlm, Some(&mask)).unwrap();
 
-    tch::manual_seed(11);
-    let cached = sample_actions(&head, &ctx, Some(&state), h, k).unwrap();
+    let cached = sample_actions(&head, &ctx, Some(&state), h, k, &mut Rng::new(11)).unwrap();
     assert_eq!(cached.size(), [b, h, a]);
 
-    tch::manual_seed(11);
     let reference = tch::no_grad(|| {
-        let a0 = Tensor::randn([b, h, a], F32);
+        let a0 = Rng::new(11).normal(&[b, h, a]).unwrap();
         euler(&a0, k, |x, t| {
             let t = Tensor::full([b], t, F32);
             head.velocity_uncached(&h_vlm, Some(&mask), x, &t, Some(&state))
@@ -230,8 +228,7 @@ fn sampler_with_cache_matches_uncached_sampler() {
     );
 
     // Another seed draws other noise, so the comparison above is not vacuous.
-    tch::manual_seed(12);
-    let other = sample_actions(&head, &ctx, Some(&state), h, k).unwrap();
+    let other = sample_actions(&head, &ctx, Some(&state), h, k, &mut Rng::new(12)).unwrap();
     assert!(max_abs_diff(&cached, &other) > 1e-3);
 }
 
@@ -368,9 +365,8 @@ fn context_mask_hides_padding() {
 #[test]
 fn training_time_distribution() {
     let _rng = rng_lock();
-    tch::manual_seed(4);
     let n = 20000;
-    let t = sample_time(n, CPU).unwrap();
+    let t = sample_time(&mut Rng::new(4), n, CPU).unwrap();
     assert_eq!(t.size(), [n]);
     assert_eq!(t.kind(), Kind::Float);
     let (lo, hi) = (t.min().double_value(&[]), t.max().double_value(&[]));
@@ -387,9 +383,13 @@ fn training_time_distribution() {
         .mean(Kind::Double)
         .double_value(&[]);
     assert!((below - 0.647).abs() < 0.02, "P(t < 0.5) = {below}");
-    tch::manual_seed(4);
-    assert_eq!(max_abs_diff(&t, &sample_time(n, CPU).unwrap()), 0.0);
-    expect_err(sample_time(0, CPU), &["batch"]);
+    assert_eq!(
+        max_abs_diff(&t, &sample_time(&mut Rng::new(4), n, CPU).unwrap()),
+        0.0
+    );
+    let other = sample_time(&mut Rng::new(5), n, CPU).unwrap();
+    assert!(max_abs_diff(&t, &other) > 0.1, "another seed, other times");
+    expect_err(sample_time(&mut Rng::new(4), 0, CPU), &["batch"]);
 }
 
 #[test]
@@ -408,9 +408,9 @@ fn loss_ignores_masked_steps() {
     let mask = padding_mask(h, &[8, 5, 2], &[false, false, false]);
     let padf = mask.eq(0).to_kind(Kind::Float).unsqueeze(-1);
 
-    let loss = |acts: &Tensor, seed: i64, repeats: i64| {
-        tch::manual_seed(seed);
-        flow_matching_loss(&head, &ctx, acts, &mask, Some(&state), repeats)
+    let loss = |acts: &Tensor, seed: u64, repeats: i64| {
+        let mut rng = Rng::new(seed);
+        flow_matching_loss(&head, &ctx, acts, &mask, Some(&state), repeats, &mut rng)
             .unwrap()
             .double_value(&[])
     };
@@ -434,7 +434,16 @@ fn loss_ignores_masked_steps() {
 
     // Nothing real: zero, but still differentiable.
     let none = Tensor::zeros([b, h], (Kind::Int64, CPU));
-    let zero = flow_matching_loss(&head, &ctx, &actions, &none, Some(&state), 2).unwrap();
+    let zero = flow_matching_loss(
+        &head,
+        &ctx,
+        &actions,
+        &none,
+        Some(&state),
+        2,
+        &mut Rng::new(0),
+    )
+    .unwrap();
     assert_eq!(zero.size(), Vec::<i64>::new());
     assert_eq!(zero.double_value(&[]), 0.0);
     assert!(zero.requires_grad());
@@ -462,7 +471,8 @@ fn gradients_reach_every_parameter() {
     let actions = Tensor::randn([b, h, a], F32);
     let mask = padding_mask(h, &[6, 6, 3], &[false, false, false]);
     let state = Tensor::randn([b, sd], F32);
-    let loss = flow_matching_loss(&head, &ctx, &actions, &mask, Some(&state), 2).unwrap();
+    let mut rng = Rng::new(6);
+    let loss = flow_matching_loss(&head, &ctx, &actions, &mask, Some(&state), 2, &mut rng).unwrap();
     loss.backward();
 
     let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
@@ -550,10 +560,19 @@ fn tiny_head_overfits() {
     // 16 noise draws per sample keep the per-step loss steady enough to compare.
     let (steps, repeats) = (300, 16);
     let mut losses = Vec::with_capacity(steps);
+    let mut rng = Rng::new(7);
     for _ in 0..steps {
         let ctx = head.context(&h_vlm, Some(&vlm_mask)).unwrap();
-        let loss =
-            flow_matching_loss(&head, &ctx, &actions, &action_mask, Some(&state), repeats).unwrap();
+        let loss = flow_matching_loss(
+            &head,
+            &ctx,
+            &actions,
+            &action_mask,
+            Some(&state),
+            repeats,
+            &mut rng,
+        )
+        .unwrap();
         opt.backward_step(&loss);
         losses.push(loss.double_value(&[]));
     }
@@ -562,7 +581,7 @@ fn tiny_head_overfits() {
     let train_time = start.elapsed();
 
     let ctx = head.context(&h_vlm, Some(&vlm_mask)).unwrap();
-    let sampled = sample_actions(&head, &ctx, Some(&state), h, 4).unwrap();
+    let sampled = sample_actions(&head, &ctx, Some(&state), h, 4, &mut rng).unwrap();
     let err = (&sampled - &actions).abs();
     let (max_err, mean_err) = (
         err.max().double_value(&[]),
@@ -628,11 +647,15 @@ fn bad_inputs_are_named() {
             &["horizon 33", "max_horizon"]
         )
     );
+    let rng = &mut Rng::new(0);
     expect_err(
-        sample_actions(&head, &ctx, Some(&state), cfg.max_horizon + 1, 4),
+        sample_actions(&head, &ctx, Some(&state), cfg.max_horizon + 1, 4, rng),
         &["horizon", "max_horizon"],
     );
-    expect_err(sample_actions(&head, &ctx, Some(&state), h, 0), &["step"]);
+    expect_err(
+        sample_actions(&head, &ctx, Some(&state), h, 0, rng),
+        &["step"],
+    );
     expect_err(
         head.velocity(
             &ctx,
@@ -672,7 +695,7 @@ fn bad_inputs_are_named() {
     let actions = Tensor::randn([b, h, a], F32);
     let amask = Tensor::ones([b, h], (Kind::Int64, CPU));
     expect_err(
-        flow_matching_loss(&head, &ctx, &actions, &amask, Some(&state), 0),
+        flow_matching_loss(&head, &ctx, &actions, &amask, Some(&state), 0, rng),
         &["repeats"],
     );
     expect_err(
@@ -683,15 +706,16 @@ fn bad_inputs_are_named() {
             &Tensor::ones([b, h + 1], F32),
             Some(&state),
             1,
+            rng,
         ),
         &["action mask"],
     );
     expect_err(
-        flow_matching_loss(&head, &ctx, &wrong_a, &amask, Some(&state), 1),
+        flow_matching_loss(&head, &ctx, &wrong_a, &amask, Some(&state), 1, rng),
         &["actions have shape"],
     );
     expect_err(
-        flow_matching_loss(&head, &ctx, &actions, &amask, None, 1),
+        flow_matching_loss(&head, &ctx, &actions, &amask, None, 1, rng),
         &["missing state"],
     );
 
@@ -728,7 +752,7 @@ fn follows_the_varstore_kind() {
     let scale = v32.abs().max().double_value(&[]);
     println!("bf16 vs f32 velocity: max |Δ| {err:.3e} (max |v| {scale:.3})");
     assert!(err < 0.05 * scale.max(1.0), "bf16 velocity off by {err}");
-    let sampled = sample_actions(&head, &ctx, None, h, 4).unwrap();
+    let sampled = sample_actions(&head, &ctx, None, h, 4, &mut Rng::new(9)).unwrap();
     assert_eq!(sampled.kind(), Kind::BFloat16);
 }
 
@@ -749,9 +773,8 @@ fn dropout_masks_are_drawn_for_training_only() {
     let t = Tensor::rand([b], F32);
     let state = Tensor::randn([b, sd], F32);
 
-    tch::manual_seed(9);
     let masks = head
-        .draw_dropout(b, h)
+        .draw_dropout(b, h, &mut Rng::new(9))
         .unwrap()
         .expect("p = 0.2 draws masks");
     let kept = masks.kept_fraction().unwrap();
@@ -760,8 +783,7 @@ fn dropout_masks_are_drawn_for_training_only() {
     let train = head
         .velocity_train(&ctx, &noisy, &t, Some(&state), Some(&masks))
         .unwrap();
-    tch::manual_seed(9);
-    let again = head.draw_dropout(b, h).unwrap().unwrap();
+    let again = head.draw_dropout(b, h, &mut Rng::new(9)).unwrap().unwrap();
     let same = head
         .velocity_train(&ctx, &noisy, &t, Some(&state), Some(&again))
         .unwrap();
@@ -776,7 +798,10 @@ fn dropout_masks_are_drawn_for_training_only() {
         .unwrap();
     assert!(unmasked.equal(&eval));
 
-    let short = head.draw_dropout(b, h - 2).unwrap().unwrap();
+    let short = head
+        .draw_dropout(b, h - 2, &mut Rng::new(9))
+        .unwrap()
+        .unwrap();
     expect_err(
         head.velocity_train(&ctx, &noisy, &t, Some(&state), Some(&short)),
         &["dropout masks"],
@@ -786,7 +811,9 @@ fn dropout_masks_are_drawn_for_training_only() {
         ..tiny(2)
     };
     let (_vs, head) = build(&plain, d_vlm, a, Some(sd));
-    assert!(head.draw_dropout(b, h).unwrap().is_none());
+    let mut rng = Rng::new(9);
+    assert!(head.draw_dropout(b, h, &mut rng).unwrap().is_none());
+    assert_eq!(rng, Rng::new(9), "no dropout, nothing drawn");
     expect_err(
         ActionHead::new(
             nn::VarStore::new(CPU).root(),

@@ -10,7 +10,7 @@ use policy::action_head::DitConfig;
 use policy::linguistic_cot::{AuxDecoder, LinguisticCotHead};
 use policy::sequence::PromptTokens;
 use policy::visual_cot::{PooledProjectionTeacher, Teacher};
-use policy::{CotMode, DualCotPolicy, ImageInput, Observation, PolicyConfig, Targets};
+use policy::{CotMode, DualCotPolicy, ImageInput, Observation, PolicyConfig, Rng, Targets};
 use std::path::PathBuf;
 use tch::nn::OptimizerConfig;
 use tch::{Device, Kind, Tensor};
@@ -169,7 +169,9 @@ fn gradients_reach_exactly_the_trainable_parts() {
     let b = two_samples();
     let policy = build(CotMode::Both, 1);
     let aux = aux();
-    let losses = policy.loss(&b.obs, &b.targets, Some(&aux)).unwrap();
+    let losses = policy
+        .loss(&b.obs, &b.targets, Some(&aux), &mut Rng::new(0))
+        .unwrap();
     losses.total.backward();
     let vars = policy.vs.variables();
     let norm = |prefix: &str| -> f64 {
@@ -254,7 +256,9 @@ fn no_cot_has_no_query_parameters_and_frozen_tower_gets_no_gradient() {
         .layouts
         .iter()
         .all(|l| l.q_vis.is_empty() && l.q_lin.is_empty()));
-    let losses = policy.loss(&b.obs, &b.targets, None).unwrap();
+    let losses = policy
+        .loss(&b.obs, &b.targets, None, &mut Rng::new(0))
+        .unwrap();
     assert!(losses.visual.is_none() && losses.linguistic.is_none());
 
     let dir = fixtures().join("qwen3vl_tiny");
@@ -265,7 +269,7 @@ fn no_cot_has_no_query_parameters_and_frozen_tower_gets_no_gradient() {
     let frozen = DualCotPolicy::new(&vlm_cfg, tokens, cfg, Device::Cpu).unwrap();
     let aux = aux();
     frozen
-        .loss(&b.obs, &b.targets, Some(&aux))
+        .loss(&b.obs, &b.targets, Some(&aux), &mut Rng::new(0))
         .unwrap()
         .total
         .backward();
@@ -384,8 +388,11 @@ fn tiny_policy_overfits_one_batch() {
     let steps = 300;
     let start = std::time::Instant::now();
     let mut history = Vec::with_capacity(steps);
+    let mut rng = Rng::new(3);
     for _ in 0..steps {
-        let l = policy.loss(&b.obs, &b.targets, Some(&aux)).unwrap();
+        let l = policy
+            .loss(&b.obs, &b.targets, Some(&aux), &mut rng)
+            .unwrap();
         history.push([
             l.total.double_value(&[]),
             l.action,
@@ -426,8 +433,7 @@ fn tiny_policy_overfits_one_batch() {
         "every term must fall: {f:?} -> {l:?}"
     );
 
-    tch::manual_seed(11);
-    let predicted = policy.predict(&b.obs).unwrap();
+    let predicted = policy.predict(&b.obs, &mut Rng::new(11)).unwrap();
     let mask = b.targets.action_mask.to_kind(Kind::Float).unsqueeze(-1);
     let err = ((&predicted - &b.targets.actions).abs() * &mask)
         .max()
@@ -449,10 +455,12 @@ fn same_seed_gives_same_weights_and_losses() {
     let run = || {
         let policy = build(CotMode::Both, 5);
         let mut opt = tch::nn::AdamW::default().build(&policy.vs, 1e-3).unwrap();
-        tch::manual_seed(9);
+        let mut rng = Rng::new(9);
         let losses: Vec<f64> = (0..3)
             .map(|_| {
-                let l = policy.loss(&b.obs, &b.targets, Some(&aux)).unwrap();
+                let l = policy
+                    .loss(&b.obs, &b.targets, Some(&aux), &mut rng)
+                    .unwrap();
                 opt.backward_step(&l.total);
                 l.total.double_value(&[])
             })
@@ -475,30 +483,42 @@ fn inference_paths_run() {
     tch::manual_seed(0);
     let b = two_samples();
     let policy = build(CotMode::Both, 1);
-    let actions = policy.predict(&b.obs).unwrap();
+    let rng = &mut Rng::new(0);
+    let actions = policy.predict(&b.obs, rng).unwrap();
     assert_eq!(actions.size(), [2, HORIZON, ACTION_DIM]);
     let aux = aux();
     let ids = policy
         .decode_linguistic_cot(&b.obs[0], &aux, 12, Some(502))
         .unwrap();
     assert!(!ids.is_empty() && ids.len() <= 12);
-    let (ar_actions, generated) = policy.predict_ar_cot(&b.obs[0], 6).unwrap();
+    let (ar_actions, generated) = policy.predict_ar_cot(&b.obs[0], 6, rng).unwrap();
     assert_eq!(ar_actions.size(), [1, HORIZON, ACTION_DIM]);
     assert_eq!(generated.len(), 6);
     // bad input is an error, not a panic
     let mut obs = two_samples().obs;
     obs[0].state = None;
-    assert!(policy.predict(&obs).is_err());
+    assert!(policy.predict(&obs, rng).is_err());
     // a second camera for a policy trained on one is refused, not encoded
     let mut obs = two_samples().obs;
     obs[1].images.push(scene(9).0);
-    let err = policy.predict(&obs).unwrap_err().to_string();
+    let err = policy.predict(&obs, rng).unwrap_err().to_string();
     assert!(
         err.contains("observation 1 has 2 image(s); the policy was trained on 1 camera(s)"),
         "{err}"
     );
-    let err = policy.predict_ar_cot(&obs[1], 2).unwrap_err().to_string();
+    let err = policy
+        .predict_ar_cot(&obs[1], 2, rng)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("trained on 1 camera(s)"), "{err}");
+    // initial noise of another shape is refused
+    let enc = tch::no_grad(|| policy.encode(&b.obs).unwrap());
+    let wrong = Tensor::zeros([2, HORIZON + 1, ACTION_DIM], (Kind::Float, Device::Cpu));
+    let err = policy
+        .act(&enc.h_vlm, Some(&enc.mask), &b.obs, &wrong)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("initial noise has shape"), "{err}");
 }
 
 /// The two inference stages `bench latency` times on their own compose to exactly what
@@ -509,29 +529,30 @@ fn inference_stages_compose_to_predict() {
     let b = two_samples();
     for cot in [CotMode::None, CotMode::Both] {
         let policy = build(cot, 2);
-        tch::manual_seed(11);
-        let whole = policy.predict(&b.obs).unwrap();
-        tch::manual_seed(11);
+        let whole = policy.predict(&b.obs, &mut Rng::new(11)).unwrap();
+        let noise = policy.noise(&mut Rng::new(11), 2).unwrap();
         let enc = tch::no_grad(|| policy.encode(&b.obs).unwrap());
-        let staged = policy.act(&enc.h_vlm, Some(&enc.mask), &b.obs).unwrap();
+        let staged = policy
+            .act(&enc.h_vlm, Some(&enc.mask), &b.obs, &noise)
+            .unwrap();
         assert!(whole.equal(&staged), "{cot:?}: staged chunk differs");
         // another seed gives other noise, so the equality above is not vacuous
-        tch::manual_seed(12);
-        let other = policy.predict(&b.obs).unwrap();
+        let other = policy.predict(&b.obs, &mut Rng::new(12)).unwrap();
         assert!(!whole.equal(&other), "{cot:?}: the chunk ignores the noise");
     }
     let policy = build(CotMode::None, 2);
-    tch::manual_seed(13);
-    let (whole, ids) = policy.predict_ar_cot(&b.obs[1], 5).unwrap();
-    tch::manual_seed(13);
+    let (whole, ids) = policy
+        .predict_ar_cot(&b.obs[1], 5, &mut Rng::new(13))
+        .unwrap();
     let (hidden, staged_ids) = policy.generate_cot(&b.obs[1], 5).unwrap();
     let prompt = b.obs[1].instruction_ids.len() as i64;
     assert!(
         hidden.size()[1] > prompt + 5,
         "prompt + generated hidden states"
     );
+    let noise = policy.noise(&mut Rng::new(13), 1).unwrap();
     let staged = policy
-        .act(&hidden, None, std::slice::from_ref(&b.obs[1]))
+        .act(&hidden, None, std::slice::from_ref(&b.obs[1]), &noise)
         .unwrap();
     assert_eq!(ids, staged_ids);
     assert!(whole.equal(&staged), "AR-CoT: staged chunk differs");
@@ -632,7 +653,7 @@ fn teacher_forced_cot_agrees_with_the_loss_and_with_greedy_decoding() {
     assert_eq!(argmax.len(), ids.len());
     // one sample with a full mask: the mean CE is that sample's L_lin
     let l_lin = policy
-        .loss(&b.obs, &b.targets, Some(&aux))
+        .loss(&b.obs, &b.targets, Some(&aux), &mut Rng::new(0))
         .unwrap()
         .linguistic
         .unwrap();
@@ -732,7 +753,7 @@ fn activation_checkpointing_gives_the_same_gradients() {
     let b = two_samples();
     let mut policy = build(CotMode::Both, 1);
     let mut aux = aux();
-    let draws = policy.flow_draws(&b.targets).unwrap();
+    let draws = policy.flow_draws(&b.targets, &mut Rng::new(0)).unwrap();
     assert!(draws.dropout.is_some(), "the tiny DiT draws dropout masks");
     let run = |policy: &mut DualCotPolicy, aux: &mut AuxDecoder, on: bool| {
         policy.set_activation_checkpointing(on);

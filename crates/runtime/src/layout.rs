@@ -8,6 +8,8 @@
 //! - [`POLICY_CONFIG`]: `{"train": …, "policy": PolicyConfig, "inputs": InputSchema}`, the run
 //!   config, the policy's architecture and what it takes in ([`crate::schema`]);
 //! - [`NORMALIZATION`]: the state and action normalisation stats training used;
+//! - [`TEACHER_STATS`]: the per-channel mean and std the visual-CoT targets were standardised
+//!   with, when the teacher standardises them;
 //! - [`VLM_CONFIG`], [`TOKENIZER`], [`PREPROCESSOR`]: the VLM's config, tokenizer and image
 //!   processor exactly as training used them;
 //! - for resuming training only: [`OPTIMIZER`] (AdamW moments), [`TRAIN_WEIGHTS`] (the raw
@@ -19,6 +21,7 @@ use std::path::{Path, PathBuf};
 pub const POLICY_WEIGHTS: &str = "policy.safetensors";
 pub const POLICY_CONFIG: &str = "policy_config.json";
 pub const NORMALIZATION: &str = "normalization.json";
+pub const TEACHER_STATS: &str = "teacher_stats.json";
 pub const VLM_CONFIG: &str = "vlm_config.json";
 pub const TOKENIZER: &str = "tokenizer.json";
 pub const PREPROCESSOR: &str = "preprocessor_config.json";

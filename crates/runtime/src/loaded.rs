@@ -1,7 +1,8 @@
 //! A trained checkpoint ready to act: weights, policy config, normalisation stats and the VLM's
 //! tokenizer/processor, all read from the checkpoint directory; raw camera frames, instruction
 //! and state in, an unnormalised action chunk out. The simulator evaluator and the policy server
-//! both drive it.
+//! both drive it, each with the generator its sampling noise comes from ([`policy::Rng`]: one per
+//! evaluation, one per client connection).
 
 use crate::checkpoint::check_head_version;
 use crate::layout::{
@@ -15,7 +16,7 @@ use models::processor::ImageProcessor;
 use models::prompt::Tokenizer;
 use models::qwen3_vl::Qwen3VlConfig;
 use policy::sequence::PromptTokens;
-use policy::{DualCotPolicy, ImageInput, Observation, PolicyConfig};
+use policy::{DualCotPolicy, ImageInput, Observation, PolicyConfig, Rng};
 use std::path::Path;
 use tch::{Device, Kind, Tensor};
 
@@ -82,13 +83,16 @@ impl LoadedPolicy {
         let vlm_cfg = Qwen3VlConfig::from_file(&dir.join(VLM_CONFIG))?;
         let tokenizer = Tokenizer::from_file(&dir.join(TOKENIZER))?;
         let processor = ImageProcessor::from_file(dir.join(PREPROCESSOR))?;
-        let policy = DualCotPolicy::new(
-            &vlm_cfg,
-            PromptTokens::from_tokenizer(&tokenizer)?,
-            pc,
-            device,
-        )?;
-        let mut policy = policy;
+        // built as zeros, then overwritten: loading draws nothing from libtorch's generator
+        let mut policy = {
+            let _zeros = models::nn::skip_init();
+            DualCotPolicy::new(
+                &vlm_cfg,
+                PromptTokens::from_tokenizer(&tokenizer)?,
+                pc,
+                device,
+            )?
+        };
         Weights::open(&dir.join(POLICY_WEIGHTS))?.load_into(&policy.vs, "", |_| vec![])?;
         if kind != Kind::Float {
             policy.vs.set_kind(kind);
@@ -116,27 +120,53 @@ impl LoadedPolicy {
         })
     }
 
-    /// An action chunk (H steps of `action_dim`, in the dataset's units) for one observation.
+    /// An action chunk (H steps of `action_dim`, in the dataset's units) for one observation,
+    /// its initial noise drawn from `rng`.
     pub fn act(
         &self,
         images: &[image::RgbImage],
         instruction: &str,
         state: Option<&[f32]>,
+        rng: &mut Rng,
     ) -> Result<Vec<Vec<f32>>> {
-        let mut chunks = self.act_batch(&[ActInput {
+        let input = ActInput {
             images,
             instruction,
             state,
-        }])?;
+        };
+        let mut chunks = self.act_batch(&[input], rng)?;
         chunks
             .pop()
             .ok_or_else(|| RuntimeError::Input("the policy returned no chunk".into()))
     }
 
-    /// One chunk per input from a single batched forward pass (what the policy server runs
-    /// for concurrent clients). Noise is drawn for the whole batch at once, so a chunk depends
-    /// on its batch-mates' count, as sampling from any batched flow-matching policy does.
-    pub fn act_batch(&self, batch: &[ActInput<'_>]) -> Result<Vec<Vec<Vec<f32>>>> {
+    /// One chunk per input from a single batched forward pass, the initial noise of input i
+    /// being the i-th row drawn from `rng` ([`Self::noise`]).
+    pub fn act_batch(&self, batch: &[ActInput<'_>], rng: &mut Rng) -> Result<Vec<Vec<Vec<f32>>>> {
+        if batch.is_empty() {
+            return Ok(Vec::new());
+        }
+        let noise = self.noise(rng, batch.len())?;
+        self.act_batch_from(batch, &noise)
+    }
+
+    /// The initial noise of `rows` chunks, `[rows, H, A]`, drawn from `rng` row after row: a
+    /// batch of rows from one generator equals that many single draws.
+    pub fn noise(&self, rng: &mut Rng, rows: usize) -> Result<Tensor> {
+        let rows = i64::try_from(rows)
+            .map_err(|_| RuntimeError::Input(format!("{rows} rows of noise are too many")))?;
+        Ok(self.policy.noise(rng, rows)?)
+    }
+
+    /// As [`Self::act_batch`], from the given initial noise `[B, H, A]`, row i for input i
+    /// (what the policy server runs for concurrent clients, each row drawn from its own
+    /// client's generator). A chunk then depends on its batch-mates only through the padding
+    /// of the batch, up to float rounding.
+    pub fn act_batch_from(
+        &self,
+        batch: &[ActInput<'_>],
+        noise: &Tensor,
+    ) -> Result<Vec<Vec<Vec<f32>>>> {
         if batch.is_empty() {
             return Ok(Vec::new());
         }
@@ -153,7 +183,7 @@ impl LoadedPolicy {
             .iter()
             .map(|input| self.observation(input))
             .collect::<Result<Vec<_>>>()?;
-        let chunk = self.policy.predict(&obs)?; // [B, H, A]
+        let chunk = self.policy.predict_from(&obs, noise)?; // [B, H, A]
         let (h, a) = (chunk.size()[1] as usize, chunk.size()[2] as usize);
         let flat: Vec<f32> = Vec::<f32>::try_from(chunk.f_flatten(0, -1)?)?;
         flat.chunks(h * a)

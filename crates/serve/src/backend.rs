@@ -1,5 +1,8 @@
-//! The policy interface the server calls, plus small test backends.
+//! The policy interface the server calls, what a backend keeps per client connection, plus
+//! small test backends.
 
+use std::any::Any;
+use std::fmt;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -31,15 +34,64 @@ impl ActionChunk {
     }
 }
 
+/// What a backend keeps for one client connection — the generator its sampling noise comes
+/// from, say — so that what a client gets depends on its own requests only, not on other
+/// clients'. Made by [`PolicyBackend::open_session`] when the client connects, handed to
+/// [`PolicyBackend::infer`] with each of that connection's observations, dropped when it
+/// leaves. Clones share the one state.
+#[derive(Clone, Default)]
+pub struct SessionState(Option<Arc<Mutex<Box<dyn Any + Send>>>>);
+
+impl SessionState {
+    pub fn new<T: Any + Send>(state: T) -> Self {
+        SessionState(Some(Arc::new(Mutex::new(Box::new(state)))))
+    }
+
+    /// Runs `f` on the state; an error when the session holds none, or no `T`.
+    pub fn with<T: Any, R>(&self, f: impl FnOnce(&mut T) -> R) -> Result<R, String> {
+        let cell = self
+            .0
+            .as_ref()
+            .ok_or_else(|| "this connection has no backend state".to_owned())?;
+        // a panic while it was held fails that batch only; the state itself stays usable
+        let mut guard = cell.lock().unwrap_or_else(|e| e.into_inner());
+        let state = guard
+            .downcast_mut::<T>()
+            .ok_or_else(|| "this connection's backend state has another type".to_owned())?;
+        Ok(f(state))
+    }
+}
+
+impl fmt::Debug for SessionState {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(if self.0.is_some() {
+            "SessionState(..)"
+        } else {
+            "SessionState(none)"
+        })
+    }
+}
+
 /// A policy the server can run. `infer` is called on one dedicated worker thread (never on the
-/// async runtime), with `1..=max_batch()` observations; it must return one chunk per
+/// async runtime), with `1..=max_batch()` observations, possibly from several connections, and
+/// the session state of each observation's connection (`sessions[i]` for `batch[i]`; one
+/// connection's observations come in the order it sent them); it must return one chunk per
 /// observation, in order. A returned `Err` (or a panic) fails that batch's requests only.
 pub trait PolicyBackend: Send + Sync + 'static {
     /// Sent to each client on connect (openpi sends the policy's metadata dict).
     fn metadata(&self) -> serde_json::Value;
     /// The largest batch `infer` accepts (≥ 1).
     fn max_batch(&self) -> usize;
-    fn infer(&self, batch: &[Observation]) -> Result<Vec<ActionChunk>, String>;
+    /// The state of a new connection (called on the async runtime when a client connects:
+    /// keep it cheap). The default keeps nothing.
+    fn open_session(&self) -> SessionState {
+        SessionState::default()
+    }
+    fn infer(
+        &self,
+        batch: &[Observation],
+        sessions: &[SessionState],
+    ) -> Result<Vec<ActionChunk>, String>;
 }
 
 /// Deterministic test backend: action `[t][d] = state[d % state_len] + t` (0 without state),
@@ -104,7 +156,11 @@ impl PolicyBackend for EchoBackend {
         self.max_batch
     }
 
-    fn infer(&self, batch: &[Observation]) -> Result<Vec<ActionChunk>, String> {
+    fn infer(
+        &self,
+        batch: &[Observation],
+        _sessions: &[SessionState],
+    ) -> Result<Vec<ActionChunk>, String> {
         if let Ok(mut b) = self.batches.lock() {
             b.push(batch.len());
         }
@@ -140,10 +196,17 @@ impl<B: PolicyBackend> PolicyBackend for SlowBackend<B> {
     fn max_batch(&self) -> usize {
         self.inner.max_batch()
     }
-    fn infer(&self, batch: &[Observation]) -> Result<Vec<ActionChunk>, String> {
+    fn open_session(&self) -> SessionState {
+        self.inner.open_session()
+    }
+    fn infer(
+        &self,
+        batch: &[Observation],
+        sessions: &[SessionState],
+    ) -> Result<Vec<ActionChunk>, String> {
         self.calls.fetch_add(1, Ordering::SeqCst);
         std::thread::sleep(self.delay);
-        self.inner.infer(batch)
+        self.inner.infer(batch, sessions)
     }
 }
 
@@ -154,7 +217,14 @@ impl<B: PolicyBackend + ?Sized> PolicyBackend for Arc<B> {
     fn max_batch(&self) -> usize {
         (**self).max_batch()
     }
-    fn infer(&self, batch: &[Observation]) -> Result<Vec<ActionChunk>, String> {
-        (**self).infer(batch)
+    fn open_session(&self) -> SessionState {
+        (**self).open_session()
+    }
+    fn infer(
+        &self,
+        batch: &[Observation],
+        sessions: &[SessionState],
+    ) -> Result<Vec<ActionChunk>, String> {
+        (**self).infer(batch, sessions)
     }
 }

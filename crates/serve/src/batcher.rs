@@ -1,10 +1,12 @@
 //! The batcher: one inference thread that gathers requests from every connection into
 //! batches (up to `max_batch`, waiting up to `max_wait` for more only while other connections
-//! are open), runs the backend once per batch, checks what it returned, and answers each
-//! request through its own channel. A backend error or panic answers the whole batch with the
-//! error; requests whose client went away are dropped unanswered.
+//! are open), runs the backend once per batch with each request's connection state, checks
+//! what it returned, and answers each request through its own channel. Requests are taken in
+//! the order they arrive, so one connection's reach the backend in the order it sent them. A
+//! backend error or panic answers the whole batch with the error; requests whose client went
+//! away are dropped unanswered.
 
-use crate::backend::{ActionChunk, PolicyBackend};
+use crate::backend::{ActionChunk, PolicyBackend, SessionState};
 use crate::schema::Observation;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -15,9 +17,11 @@ use tokio::sync::oneshot;
 /// The action chunk and the batch's inference time in ms, or why there is none.
 pub type JobResult = Result<(ActionChunk, f64), String>;
 
-/// One observation to infer, and where its result goes.
+/// One observation to infer, the state of the connection it came from, and where its result
+/// goes.
 pub struct Job {
     pub obs: Observation,
+    pub session: SessionState,
     pub reply: oneshot::Sender<JobResult>,
 }
 
@@ -68,10 +72,16 @@ fn worker(
         if jobs.is_empty() {
             continue;
         }
-        let (obs, replies): (Vec<Observation>, Vec<_>) =
-            jobs.into_iter().map(|j| (j.obs, j.reply)).unzip();
+        let mut obs = Vec::with_capacity(jobs.len());
+        let mut sessions = Vec::with_capacity(jobs.len());
+        let mut replies = Vec::with_capacity(jobs.len());
+        for j in jobs {
+            obs.push(j.obs);
+            sessions.push(j.session);
+            replies.push(j.reply);
+        }
         let t0 = Instant::now();
-        let result = catch_unwind(AssertUnwindSafe(|| backend.infer(&obs)));
+        let result = catch_unwind(AssertUnwindSafe(|| backend.infer(&obs, &sessions)));
         let ms = t0.elapsed().as_secs_f64() * 1e3;
         let result = match result {
             Ok(Ok(chunks)) if chunks.len() == obs.len() => {

@@ -13,7 +13,8 @@
 //! (upgrade, health, API key), `session` (one websocket connection), `batcher` (the inference
 //! thread batching across connections), `openpi` and `starvla` (the two request formats).
 //!
-//! Plug a real policy in by implementing [`PolicyBackend`] and calling [`run`] or [`serve`].
+//! Plug a real policy in by implementing [`PolicyBackend`] (with a [`SessionState`] per
+//! connection where answers must not depend on other clients) and calling [`run`] or [`serve`].
 //! [`Client`] is the matching blocking client.
 
 pub mod backend;
@@ -29,7 +30,7 @@ pub mod server;
 mod session;
 mod starvla;
 
-pub use backend::{ActionChunk, EchoBackend, PolicyBackend, SlowBackend};
+pub use backend::{ActionChunk, EchoBackend, PolicyBackend, SessionState, SlowBackend};
 pub use background::BackgroundServer;
 pub use client::{Client, ClientError, ReplyActions};
 pub use config::{Protocol, ServeError, ServerConfig};

@@ -54,10 +54,11 @@ impl Server {
         let sessions = Arc::new(AtomicUsize::new(0));
         let max_batch = cfg.max_batch.min(backend.max_batch());
         let max_wait = Duration::from_millis(cfg.max_wait_ms);
-        let tx = batcher::spawn(backend, max_batch, max_wait, sessions.clone())?;
+        let tx = batcher::spawn(backend.clone(), max_batch, max_wait, sessions.clone())?;
         let shared = Arc::new(Shared {
             cfg,
             metadata,
+            backend,
             jobs: tx,
             sessions,
         });

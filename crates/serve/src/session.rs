@@ -5,7 +5,7 @@
 //! cancels), and answered; and the connection's closing (1000, 1001 on shutdown, 1011 after an
 //! openpi error).
 
-use crate::backend::ActionChunk;
+use crate::backend::{ActionChunk, PolicyBackend, SessionState};
 use crate::batcher::Job;
 use crate::config::{Protocol, ServerConfig};
 use crate::msgpack::{self, Value};
@@ -31,6 +31,8 @@ pub struct Shared {
     pub cfg: ServerConfig,
     /// The backend's metadata, msgpack-encoded: the first frame of every connection.
     pub metadata: Vec<u8>,
+    /// Makes each connection's backend state.
+    pub backend: Arc<dyn PolicyBackend>,
     pub jobs: mpsc::Sender<Job>,
     /// Open websocket sessions: the batcher waits for at most this many requests per batch.
     pub sessions: Arc<AtomicUsize>,
@@ -61,6 +63,8 @@ pub struct Session {
     /// A message that arrived while a reply was pending (handled next).
     queued: VecDeque<Message>,
     prev_total_ms: Option<f64>,
+    /// The backend's state for this connection (e.g. its sampling generator).
+    state: SessionState,
 }
 
 /// The outcome of handling one message.
@@ -84,6 +88,7 @@ impl Session {
             Protocol::OpenPi => Some(Mode::OpenPi),
             Protocol::StarVla => Some(Mode::StarVla),
         };
+        let state = shared.backend.open_session();
         Session {
             ws,
             shared,
@@ -91,6 +96,7 @@ impl Session {
             mode,
             queued: VecDeque::new(),
             prev_total_ms: None,
+            state,
         }
     }
 
@@ -306,7 +312,12 @@ impl Session {
         let mut rxs = Vec::with_capacity(obs.len());
         for o in obs {
             let (tx, rx) = oneshot::channel();
-            if self.shared.jobs.send(Job { obs: o, reply: tx }).is_err() {
+            let job = Job {
+                obs: o,
+                session: self.state.clone(),
+                reply: tx,
+            };
+            if self.shared.jobs.send(job).is_err() {
                 return Err(Interrupt::Protocol(
                     "inference worker is not running".into(),
                 ));

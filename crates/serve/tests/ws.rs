@@ -8,7 +8,8 @@ use std::time::{Duration, Instant};
 use common::*;
 use futures_util::{SinkExt, StreamExt};
 use serve::{
-    ActionChunk, EchoBackend, Observation, PolicyBackend, ServerConfig, SlowBackend, Value,
+    ActionChunk, EchoBackend, Observation, PolicyBackend, ServerConfig, SessionState, SlowBackend,
+    Value,
 };
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
@@ -503,6 +504,85 @@ async fn requests_from_several_clients_are_batched() {
     srv.stop().await;
 }
 
+/// Answers each observation with how many its connection has sent so far (its session state)
+/// and the observation's first state value; records the batch sizes.
+struct PerConnection {
+    batches: std::sync::Mutex<Vec<usize>>,
+}
+
+impl PolicyBackend for PerConnection {
+    fn metadata(&self) -> serde_json::Value {
+        serde_json::json!({})
+    }
+    fn max_batch(&self) -> usize {
+        4
+    }
+    fn open_session(&self) -> SessionState {
+        SessionState::new(0u32)
+    }
+    fn infer(
+        &self,
+        batch: &[Observation],
+        sessions: &[SessionState],
+    ) -> Result<Vec<ActionChunk>, String> {
+        self.batches.lock().unwrap().push(batch.len());
+        batch
+            .iter()
+            .zip(sessions)
+            .map(|(obs, session)| {
+                let seen = session.with(|n: &mut u32| {
+                    *n += 1;
+                    *n
+                })?;
+                let first = obs.state.as_ref().map_or(0.0, |s| s[0]);
+                ActionChunk::new(vec![seen as f32, first], 1, 2)
+            })
+            .collect()
+    }
+}
+
+/// Each observation reaches the backend with its own connection's state, in the order the
+/// connection sent them, whether batched with other clients' or not.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn each_request_carries_its_own_connections_state() {
+    let backend = Arc::new(PerConnection {
+        batches: Default::default(),
+    });
+    let cfg = ServerConfig {
+        max_batch: 4,
+        max_wait_ms: 50,
+        ..cfg()
+    };
+    let srv = TestServer::start(cfg, backend.clone()).await;
+    let mut clients = Vec::new();
+    for c in 0..6 {
+        let addr = srv.addr;
+        clients.push(tokio::spawn(async move {
+            let (mut ws, _) = connect(addr).await;
+            for i in 1..=5 {
+                let s = [c as f32 * 10.0 + i as f32; 8];
+                let r = infer(&mut ws, &libero_obs(&s, "")).await;
+                assert_eq!(
+                    actions(&r).1,
+                    vec![i as f32, s[0]],
+                    "client {c} request {i}"
+                );
+            }
+        }));
+    }
+    for c in clients {
+        c.await.unwrap();
+    }
+    let sizes = backend.batches.lock().unwrap().clone();
+    assert_eq!(sizes.iter().sum::<usize>(), 30, "{sizes:?}");
+    assert!(sizes.iter().any(|&b| b > 1), "never batched: {sizes:?}");
+    // a new connection starts from a fresh state
+    let (mut ws, _) = connect(srv.addr).await;
+    let r = infer(&mut ws, &libero_obs(&[7.0; 8], "")).await;
+    assert_eq!(actions(&r).1, vec![1.0, 7.0]);
+    srv.stop().await;
+}
+
 struct Faulty {
     panic: bool,
 }
@@ -514,7 +594,11 @@ impl PolicyBackend for Faulty {
     fn max_batch(&self) -> usize {
         1
     }
-    fn infer(&self, batch: &[Observation]) -> Result<Vec<ActionChunk>, String> {
+    fn infer(
+        &self,
+        batch: &[Observation],
+        _sessions: &[SessionState],
+    ) -> Result<Vec<ActionChunk>, String> {
         if batch[0].prompt == "good" {
             return Ok(vec![ActionChunk::new(vec![0.0; 14], 2, 7)?]);
         }

@@ -37,6 +37,25 @@ pub struct EvalConfig {
     pub rollouts_per_suite: usize,
 }
 
+/// The evaluation protocol `dualcot demo` reports and `sim eval` defaults to, so that a plain
+/// `sim eval --policy <the demo's checkpoint>` re-runs the demo's evaluation episode for
+/// episode.
+pub mod protocol {
+    /// Episodes per task.
+    pub const EPISODES_PER_TASK: usize = 5;
+    /// Actions executed from each predicted chunk before the policy is queried again.
+    pub const REPLAN: usize = 2;
+    /// Episodes of a suite run in lockstep, their observations batched into one forward.
+    pub const BATCH: usize = 64;
+    /// Expert demonstrations per task the demo records, from initial states 0..20.
+    pub const DEMONSTRATIONS_PER_TASK: usize = 20;
+    /// The first initial state evaluated (the states after the demonstrations'), which also
+    /// seeds the policy's sampling.
+    pub const SEED: u64 = DEMONSTRATIONS_PER_TASK as u64;
+    /// Camera image side in pixels.
+    pub const RESOLUTION: u32 = 64;
+}
+
 impl Default for EvalConfig {
     fn default() -> Self {
         Self {
@@ -207,6 +226,36 @@ impl EvalReport {
         if !chains.is_empty() {
             s += &format!(
                 "\n## Sub-task chains\n\nPer task with several sub-tasks: of the episodes that had the k-th sub-task to do next (the ones before it done), how many got it done too:\n\n{chains}"
+            );
+        }
+        s
+    }
+
+    /// `(suite, solved, episodes)` per suite, in the report's order.
+    pub fn suite_counts(&self) -> Vec<(String, usize, usize)> {
+        self.suites
+            .iter()
+            .map(|s| (s.suite.name().to_string(), s.successes, s.episodes))
+            .collect()
+    }
+
+    /// Episodes solved per suite with the rate's 95 % Wilson interval, and, given a baseline
+    /// evaluated on the same episodes (e.g. the random policy), the one-sided Fisher exact test
+    /// that this policy is above it (markdown).
+    pub fn uncertainty_section(&self, baseline: Option<&EvalReport>) -> String {
+        let mut s = "## Uncertainty\n\nEpisodes solved, and the success rate's 95 % interval (Wilson, %):\n\n| suite | solved (interval) |\n|---|---|\n".to_string();
+        for (name, k, n) in self.suite_counts() {
+            s += &format!("| {name} | {} |\n", crate::stats::interval_cell(k, n));
+        }
+        if let Some(b) = baseline {
+            s += &format!(
+                "\n{}\n",
+                crate::stats::versus_baseline(
+                    &format!("`{}`", self.policy),
+                    &self.suite_counts(),
+                    &format!("`{}`", b.policy),
+                    &b.suite_counts()
+                )
             );
         }
         s

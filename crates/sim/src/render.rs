@@ -137,6 +137,19 @@ fn norm(a: [f32; 3]) -> [f32; 3] {
     [a[0] / l, a[1] / l, a[2] / l]
 }
 
+/// Vertical field of view of the agent-view camera, degrees.
+pub const AGENT_FOV_Y_DEG: f32 = 52.0;
+/// Vertical field of view of the wrist camera, degrees.
+pub const WRIST_FOV_Y_DEG: f32 = 75.0;
+
+/// The focal length in pixels of a camera `height` pixels high with this vertical field of
+/// view. Pixel (i, j) (column, row) looks along `(u, v, 1)` in the camera frame (x right, y up,
+/// z forward) with `u = (i + 0.5 - width/2) / focal`, `v = (height/2 - j - 0.5) / focal`, and
+/// its depth is the z of the point it sees.
+pub fn focal_px(fov_y_deg: f32, height: u32) -> f32 {
+    0.5 * height as f32 / (0.5 * fov_y_deg.to_radians()).tan()
+}
+
 impl Camera {
     pub fn look_at(
         pos: [f32; 3],
@@ -149,7 +162,7 @@ impl Camera {
         let fwd = norm(sub(at, pos));
         let right = norm(cross(fwd, up_hint));
         let up = cross(right, fwd);
-        let focal = 0.5 * height as f32 / (0.5 * fov_y_deg.to_radians()).tan();
+        let focal = focal_px(fov_y_deg, height);
         Self {
             pos,
             fwd,
@@ -167,7 +180,7 @@ impl Camera {
             [0.0, -0.42, 0.46],
             [0.0, 0.08, 0.0],
             [0.0, 0.0, 1.0],
-            52.0,
+            AGENT_FOV_Y_DEG,
             width,
             height,
         )
@@ -183,7 +196,7 @@ impl Camera {
         let pos = [g.pos[0] + b[0], g.pos[1] + b[1], g.pos[2] + 0.15];
         let at = [g.pos[0] + f[0], g.pos[1] + f[1], g.pos[2] - 0.08];
         let up = [f[0], f[1], 0.0];
-        Self::look_at(pos, at, up, 75.0, width, height)
+        Self::look_at(pos, at, up, WRIST_FOV_Y_DEG, width, height)
     }
 
     fn ray(&self, px: u32, py: u32) -> [f32; 3] {

@@ -95,6 +95,16 @@ pub fn rollout_strip(report: &EvalReport, per_row: usize) -> Option<RgbImage> {
 /// Write `report.md`, `report.json` (full results), `summary.json`, `success.png` and
 /// `rollouts.png` (when rollouts were kept) into `dir`; returns the paths written.
 pub fn write_report(report: &EvalReport, dir: &Path) -> Result<Vec<PathBuf>, SimError> {
+    write_report_against(report, None, dir)
+}
+
+/// [`write_report`] with report.md's uncertainty section also testing the policy against
+/// `baseline`, a report of another policy on the same episodes.
+pub fn write_report_against(
+    report: &EvalReport,
+    baseline: Option<&EvalReport>,
+    dir: &Path,
+) -> Result<Vec<PathBuf>, SimError> {
     std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
         path: dir.to_path_buf(),
         source,
@@ -109,6 +119,8 @@ pub fn write_report(report: &EvalReport, dir: &Path) -> Result<Vec<PathBuf>, Sim
     };
     let mut out = Vec::new();
     let mut md = report.markdown();
+    md += "\n";
+    md += &report.uncertainty_section(baseline);
     md += "\n![success per suite](success.png)\n";
     let strip = rollout_strip(report, 8);
     if strip.is_some() {

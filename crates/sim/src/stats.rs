@@ -40,6 +40,49 @@ pub fn fisher_greater(k_a: usize, n_a: usize, k_b: usize, n_b: usize) -> f64 {
     tail.min(1.0)
 }
 
+/// `k/n (lo–hi)`: episodes solved of those run and the rate's 95 % Wilson interval in %.
+pub fn interval_cell(successes: usize, n: usize) -> String {
+    let (lo, hi) = wilson_interval(successes, n, Z_95);
+    format!("{successes}/{n} ({:.1}–{:.1})", 100.0 * lo, 100.0 * hi)
+}
+
+/// One line setting a policy's per-suite successes against a baseline's on the same episodes
+/// (one-sided Fisher exact p per suite, and on which suites it is above at p < 0.05): what the
+/// demo prints against random and `sim eval`'s report carries. `suites` and `baseline` are
+/// `(suite, solved, episodes)` in the same order.
+pub fn versus_baseline(
+    label: &str,
+    suites: &[(String, usize, usize)],
+    baseline_name: &str,
+    baseline: &[(String, usize, usize)],
+) -> String {
+    let mut ps = Vec::new();
+    let (mut above, mut not) = (Vec::new(), Vec::new());
+    for ((name, k, n), (_, kb, nb)) in suites.iter().zip(baseline) {
+        let p = fisher_greater(*k, *n, *kb, *nb);
+        let shown = if p < 0.001 {
+            "< 0.001".to_string()
+        } else {
+            format!("{p:.3}")
+        };
+        ps.push(format!("{name} {shown}"));
+        if p < 0.05 {
+            above.push(name.as_str());
+        } else {
+            not.push(name.as_str());
+        }
+    }
+    let verdict = match (above.is_empty(), not.is_empty()) {
+        (false, true) => "every suite".to_string(),
+        (true, _) => format!("none ({})", not.join(", ")),
+        (false, false) => format!("{}, not on {}", above.join(", "), not.join(", ")),
+    };
+    format!(
+        "{label} against {baseline_name}, one-sided Fisher exact p: {}; above it at p < 0.05 on {verdict}",
+        ps.join(", ")
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -45,10 +45,7 @@ pub fn pretrain_aux_lm(
             "no CoT text to pretrain the aux LM on".into(),
         ));
     }
-    tch::manual_seed(pc.seed as i64);
     let starts = pc.prefix_len.max(1);
-    let vs = VarStore::new(device);
-    let lm = Qwen3Lm::new(vs.root(), cfg)?;
     let encode = |t: &String| {
         // the policy's targets: at most `max_tokens − 1` CoT tokens, then `end`
         let mut ids = vec![start; starts];
@@ -80,6 +77,21 @@ pub fn pretrain_aux_lm(
         }
         Ok::<_, TrainError>(corpus)
     })?;
+    // the initial weights and the shuffle are libtorch's draws from the seed, whatever else runs
+    // in the process (tokenising draws nothing, so it runs before the lock is taken)
+    let (vs, lm, order) = {
+        let _rng = policy::rng::seed_global(pc.seed as i64);
+        let vs = VarStore::new(device);
+        let lm = Qwen3Lm::new(vs.root(), cfg)?;
+        // a seeded shuffle: callers pass sorted, deduplicated texts, and batches taken in that
+        // order would show the LM one task's CoTs at a time (and, in a short stage, only the
+        // first few)
+        let order = Vec::<i64>::try_from(Tensor::f_randperm(
+            corpus.len() as i64,
+            (tch::Kind::Int64, Device::Cpu),
+        )?)?;
+        (vs, lm, order)
+    };
     let params: Vec<(String, Tensor, usize)> =
         vs.variables().into_iter().map(|(n, t)| (n, t, 0)).collect();
     let mut opt = AdamW::new(params, AdamWConfig::uniform(pc.lr, 1))?;
@@ -88,12 +100,6 @@ pub fn pretrain_aux_lm(
         total_steps: pc.steps,
         floor: 0.1,
     };
-    // a seeded shuffle: callers pass sorted, deduplicated texts, and batches taken in that order
-    // would show the LM one task's CoTs at a time (and, in a short stage, only the first few)
-    let order = Vec::<i64>::try_from(Tensor::f_randperm(
-        corpus.len() as i64,
-        (tch::Kind::Int64, Device::Cpu),
-    )?)?;
     let mut losses = Vec::with_capacity(pc.steps as usize);
     let mut cursor = 0usize;
     for step in 0..pc.steps {

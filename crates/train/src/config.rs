@@ -159,7 +159,26 @@ impl ModelSection {
 pub enum TeacherSection {
     /// Simulator depth stored as packed 16-bit millimetres in an image feature, tiled in
     /// `patch × patch` patches.
-    Depth { camera: String, patch: i64 },
+    Depth {
+        camera: String,
+        patch: i64,
+        /// Standardise the targets per channel over the dataset (default false).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        standardize: Option<bool>,
+    },
+    /// The geometric teacher: from a packed depth feature and the intrinsics recorded in its
+    /// `info`, per `patch × patch` tile the camera-frame points and unit rays
+    /// (`policy::pointmap_teacher`).
+    Pointmap {
+        camera: String,
+        patch: i64,
+        /// Add the surface normals from the pointmap's finite differences (default false).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        normals: Option<bool>,
+        /// Standardise the targets per channel over the dataset (default true).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        standardize: Option<bool>,
+    },
     /// Depth Anything 3 on an RGB camera (a VLM camera or another one): the dense features of
     /// `layer` (a block index or a list, concatenated; default the model's last output layer)
     /// of the DA3 checkpoint directory `checkpoint`, after the package's preprocessing at
@@ -173,7 +192,23 @@ pub enum TeacherSection {
         process_res: Option<u32>,
         #[serde(default)]
         resize: Option<String>,
+        /// Standardise the targets per channel over the dataset (default false).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        standardize: Option<bool>,
     },
+}
+
+impl TeacherSection {
+    /// Whether the targets are standardised per channel over the dataset (`standardize`; by
+    /// default only the pointmap's are).
+    pub fn standardize(&self) -> bool {
+        match self {
+            Self::Pointmap { standardize, .. } => standardize.unwrap_or(true),
+            Self::Depth { standardize, .. } | Self::Da3 { standardize, .. } => {
+                standardize.unwrap_or(false)
+            }
+        }
+    }
 }
 
 /// `layer = 11` or `layer = [5, 11]`.

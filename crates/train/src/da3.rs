@@ -21,6 +21,7 @@ pub fn teacher(
         layer,
         process_res,
         resize,
+        ..
     } = section
     else {
         return Err(TrainError::Input("not a DA3 teacher section".into()));

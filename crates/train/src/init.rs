@@ -204,13 +204,16 @@ fn write_into(dir: &Path, spec: &InitSpec) -> Result<()> {
         }
     }
     let pc = tiny_policy(spec.schema, head.as_ref())?;
-    tch::manual_seed(spec.seed as i64);
-    let policy = DualCotPolicy::new(
-        &vlm_cfg,
-        PromptTokens::from_tokenizer(&tokenizer)?,
-        pc,
-        Device::Cpu,
-    )?;
+    // the weights are libtorch's draws from the seed, whatever else runs in the process
+    let policy = {
+        let _rng = policy::rng::seed_global(spec.seed as i64);
+        DualCotPolicy::new(
+            &vlm_cfg,
+            PromptTokens::from_tokenizer(&tokenizer)?,
+            pc,
+            Device::Cpu,
+        )?
+    };
     if let Some(h) = &head {
         h.load_into(&policy.vs, "action_head.")?;
     }

@@ -1,8 +1,9 @@
 //! One optimizer step of the policy: gradient accumulation over micro-batches, a NaN/Inf guard,
 //! global grad-norm clipping, the scheduled learning rate. Micro-batch k of step s draws its
-//! noise, flow-matching times and dropout masks from libtorch's RNG seeded by (seed, s, k), so
-//! they are the same whether or not the run was interrupted before the step (a resumed run
-//! equals an uninterrupted one) and whichever thread or rank computes the micro-batch.
+//! noise, flow-matching times and dropout masks from a generator of its own seeded by
+//! (seed, s, k) ([`policy::rng::Rng`]), so they are the same whether or not the run was
+//! interrupted before the step (a resumed run equals an uninterrupted one), whichever thread or
+//! rank computes the micro-batch, and whatever else runs in the process.
 
 use crate::micro_batch::{micro_batch_backward, MicroBatchLosses};
 use crate::optim::AdamW;
@@ -12,7 +13,7 @@ use crate::schedule::Schedule;
 use crate::{Result, TrainError};
 use policy::flow_matching::FlowDraws;
 use policy::linguistic_cot::AuxDecoder;
-use policy::{DualCotPolicy, Observation, Targets};
+use policy::{DualCotPolicy, Observation, Rng, Targets};
 use tch::Tensor;
 
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -57,10 +58,10 @@ pub struct StepModels<'a> {
     pub ranks: Option<(&'a Ranks, &'a [(String, Tensor)])>,
 }
 
-/// The RNG seed of micro-batch `id` of step `step`.
-fn micro_batch_seed(seed: u64, step: u64, id: u64) -> i64 {
+/// The generator seed of micro-batch `id` of step `step`.
+fn micro_batch_seed(seed: u64, step: u64, id: u64) -> u64 {
     let base = seed.wrapping_mul(1_000_003).wrapping_add(step);
-    (base ^ id.wrapping_mul(0x9E37_79B9_7F4A_7C15)) as i64 & i64::MAX
+    base ^ id.wrapping_mul(0x9E37_79B9_7F4A_7C15)
 }
 
 /// Runs step `step` over `micro_batches` (their gradients are averaged, over every rank's when
@@ -93,8 +94,8 @@ pub fn train_step(
     let mut draws = Vec::with_capacity(micro_batches.len());
     for (i, (_, targets)) in micro_batches.iter().enumerate() {
         let id = ranks.map_or(i as u64, |r| r.micro_batch_id(i));
-        tch::manual_seed(micro_batch_seed(cfg.seed, step, id));
-        draws.push(models.policy.flow_draws(targets)?);
+        let mut rng = Rng::new(micro_batch_seed(cfg.seed, step, id));
+        draws.push(models.policy.flow_draws(targets, &mut rng)?);
     }
     let per_round = 1 + replicas.map_or(0, Replicas::len);
     // bf16 gradients of several micro-batches are summed in the optimizer's f32 buffers; under

@@ -1,13 +1,16 @@
 //! Where a run's visual-CoT targets come from ([`TeacherInput`]): none, the simulator's packed
-//! depth camera, Depth Anything 3 on a camera, or the teacher-feature cache that replaces a live
-//! teacher ([`attach`]).
+//! depth camera, its pointmap, Depth Anything 3 on a camera, or the teacher-feature cache that
+//! replaces a live teacher ([`attach`]); and standardised over the dataset ([`dataset_stats`]).
 
 use crate::teacher_cache::{cache_path, dataset_fingerprint, CacheKey, CacheStatus, TeacherCache};
+use crate::teacher_stats::{Standardizer, StatsAccumulator, TeacherStats};
 use crate::{Result, TrainError};
 use data::cot::CotSource;
 use data::dataset::LeRobotDataset;
+use data::loader::{for_each_batch, LoaderConfig};
 use data::sample::{Sample, SampleReader, SampleSchema};
 use policy::da3_teacher::Da3Teacher;
+use policy::pointmap_teacher::PointmapTeacher;
 use policy::visual_cot::{DepthPatchTeacher, Teacher};
 use std::path::PathBuf;
 use tch::{Kind, Tensor};
@@ -21,6 +24,11 @@ pub enum TeacherInput {
         camera: usize,
         teacher: DepthPatchTeacher,
     },
+    /// The camera-frame points and rays of the packed depth map at this sample camera.
+    Pointmap {
+        camera: usize,
+        teacher: PointmapTeacher,
+    },
     /// Depth Anything 3 features of the sample camera at this index.
     Da3 {
         camera: usize,
@@ -28,23 +36,42 @@ pub enum TeacherInput {
     },
     /// Features computed earlier, read from a cache by the sample's `teacher_key`.
     Cached(TeacherCache),
+    /// Another input's features standardised per channel.
+    Standardized(Box<TeacherInput>, Standardizer),
 }
 
 impl TeacherInput {
     /// The sample camera the teacher reads, if it reads one.
     pub fn camera(&self) -> Option<usize> {
         match self {
-            TeacherInput::PackedDepth { camera, .. } | TeacherInput::Da3 { camera, .. } => {
-                Some(*camera)
-            }
+            TeacherInput::PackedDepth { camera, .. }
+            | TeacherInput::Pointmap { camera, .. }
+            | TeacherInput::Da3 { camera, .. } => Some(*camera),
+            TeacherInput::Standardized(inner, _) => inner.camera(),
             TeacherInput::None | TeacherInput::Cached(_) => None,
         }
     }
 
     /// Points the teacher at another sample camera (a reader with fewer cameras).
     pub fn set_camera(&mut self, index: usize) {
-        if let TeacherInput::PackedDepth { camera, .. } | TeacherInput::Da3 { camera, .. } = self {
-            *camera = index;
+        match self {
+            TeacherInput::PackedDepth { camera, .. }
+            | TeacherInput::Pointmap { camera, .. }
+            | TeacherInput::Da3 { camera, .. } => *camera = index,
+            TeacherInput::Standardized(inner, _) => inner.set_camera(index),
+            TeacherInput::None | TeacherInput::Cached(_) => {}
+        }
+    }
+
+    /// The teacher code's [output version](DepthPatchTeacher::OUTPUT_VERSION), for the cache's
+    /// key; `None` without a live teacher.
+    pub fn output_version(&self) -> Option<u64> {
+        match self {
+            TeacherInput::PackedDepth { .. } => Some(DepthPatchTeacher::OUTPUT_VERSION),
+            TeacherInput::Pointmap { .. } => Some(PointmapTeacher::OUTPUT_VERSION),
+            TeacherInput::Da3 { .. } => Some(Da3Teacher::OUTPUT_VERSION),
+            // the cache holds raw features: standardised ones are not cached
+            TeacherInput::None | TeacherInput::Cached(_) | TeacherInput::Standardized(..) => None,
         }
     }
 
@@ -53,8 +80,10 @@ impl TeacherInput {
         match self {
             TeacherInput::None => None,
             TeacherInput::PackedDepth { teacher, .. } => Some(teacher.dims()),
+            TeacherInput::Pointmap { teacher, .. } => Some(teacher.dims()),
             TeacherInput::Da3 { teacher, .. } => Some(teacher.dims()),
             TeacherInput::Cached(cache) => Some(cache.dims()),
+            TeacherInput::Standardized(inner, _) => inner.dims(),
         }
     }
 
@@ -68,6 +97,12 @@ impl TeacherInput {
                 })?;
                 Ok(Some(teacher.features(&unpack_depth(img)?)?))
             }
+            TeacherInput::Pointmap { camera, teacher } => {
+                let img = s.images.get(*camera).ok_or_else(|| {
+                    TrainError::Input(format!("sample {} has no depth camera {camera}", s.index))
+                })?;
+                Ok(Some(teacher.features(&unpack_depth(img)?)?))
+            }
             TeacherInput::Da3 { camera, teacher } => {
                 let img = s.images.get(*camera).ok_or_else(|| {
                     TrainError::Input(format!("sample {} has no DA3 camera {camera}", s.index))
@@ -75,6 +110,10 @@ impl TeacherInput {
                 Ok(Some(teacher.features_rgb(img)?))
             }
             TeacherInput::Cached(cache) => Ok(Some(cache.features(&s.teacher_key)?)),
+            TeacherInput::Standardized(inner, standardizer) => inner
+                .features_of(s)?
+                .map(|f| standardizer.apply(&f))
+                .transpose(),
         }
     }
 }
@@ -104,7 +143,9 @@ pub fn attach(
     mut teacher: TeacherInput,
     spec: &CacheSpec,
 ) -> Result<(TeacherInput, Option<CacheStatus>)> {
-    let (Some(camera), Some((patches, dim))) = (teacher.camera(), teacher.dims()) else {
+    let (Some(camera), Some((patches, dim)), Some(teacher_code)) =
+        (teacher.camera(), teacher.dims(), teacher.output_version())
+    else {
         return Ok((teacher, None));
     };
     let name = cameras
@@ -113,19 +154,13 @@ pub fn attach(
         .ok_or_else(|| TrainError::Input(format!("teacher camera index {camera} out of range")))?;
     let key = CacheKey {
         teacher: spec.teacher.clone(),
+        teacher_code,
         patches,
         dim,
         dataset: dataset_fingerprint(ds)?,
     };
     // the cache is built from a reader of the teacher's camera alone
-    let schema = SampleSchema {
-        cameras: vec![name],
-        state: None,
-        action: spec.action.clone(),
-        horizon: 1,
-        cot: CotSource::None,
-    };
-    let reader = SampleReader::new(ds, schema).map_err(|e| TrainError::Input(e.to_string()))?;
+    let reader = camera_reader(ds, name, spec)?;
     teacher.set_camera(0);
     let path = cache_path(&spec.dir, &key.teacher);
     let live = |s: &Sample| -> Result<Tensor> {
@@ -144,6 +179,22 @@ pub fn attach(
     Ok((TeacherInput::Cached(cache), Some(status)))
 }
 
+/// A reader of the camera `camera` of `ds` alone (and the action every reader needs).
+fn camera_reader<'a>(
+    ds: &'a LeRobotDataset,
+    camera: String,
+    spec: &CacheSpec,
+) -> Result<SampleReader<'a>> {
+    let schema = SampleSchema {
+        cameras: vec![camera],
+        state: None,
+        action: spec.action.clone(),
+        horizon: 1,
+        cot: CotSource::None,
+    };
+    SampleReader::new(ds, schema).map_err(|e| TrainError::Input(e.to_string()))
+}
+
 /// `[1, H, W]` metres from a depth image packed as 16-bit millimetres over R (high) and G (low).
 pub fn unpack_depth(img: &image::RgbImage) -> Result<Tensor> {
     let mm: Vec<f32> = img
@@ -153,4 +204,81 @@ pub fn unpack_depth(img: &image::RgbImage) -> Result<Tensor> {
     Ok(Tensor::f_from_slice(&mm)?
         .f_view([1, img.height() as i64, img.width() as i64])?
         .f_to_kind(Kind::Float)?)
+}
+
+/// The per-channel stats of `teacher`'s features over every frame of `ds`, in dataset order:
+/// read from the cache when `teacher` is one, else computed by the live teacher from a reader of
+/// its camera (`cameras[teacher.camera()]`) alone. Both give the same numbers (the cache holds
+/// the live features bit for bit and the sums run in the same order). The stats name the
+/// teacher as `spec.teacher` does.
+pub fn dataset_stats(
+    ds: &LeRobotDataset,
+    cameras: &[String],
+    teacher: &mut TeacherInput,
+    spec: &CacheSpec,
+) -> Result<TeacherStats> {
+    let (_, dim) = teacher
+        .dims()
+        .ok_or_else(|| TrainError::input("no teacher to standardise"))?;
+    let mut acc = StatsAccumulator::new(dim)?;
+    if let TeacherInput::Cached(cache) = teacher {
+        for row in 0..cache.len() {
+            acc.add(&cache.row(row)?)?;
+        }
+        return acc.finish(spec.teacher.clone());
+    }
+    let camera = teacher
+        .camera()
+        .ok_or_else(|| TrainError::input("the teacher reads no camera to standardise over"))?;
+    let name = cameras
+        .get(camera)
+        .cloned()
+        .ok_or_else(|| TrainError::Input(format!("teacher camera index {camera} out of range")))?;
+    let reader = camera_reader(ds, name, spec)?;
+    // the same order as the cache's build: one pass over the dataset, unshuffled
+    let loader = LoaderConfig {
+        batch_size: 32,
+        shuffle: false,
+        workers: spec.workers,
+        drop_last: false,
+        ..Default::default()
+    };
+    teacher.set_camera(0);
+    let mut failure = None;
+    let passed = for_each_batch(&reader, &loader, 0, |_, samples| {
+        for s in &samples {
+            let added = teacher.features_of(s).and_then(|f| match f {
+                Some(f) => acc.add(&f),
+                None => Err(TrainError::input("the teacher gave no features")),
+            });
+            if let Err(e) = added {
+                failure = Some(e);
+                return Err(data::DataError::input("teacher features failed"));
+            }
+        }
+        Ok(())
+    });
+    teacher.set_camera(camera);
+    passed.map_err(|e| {
+        failure
+            .take()
+            .unwrap_or_else(|| TrainError::input(e.to_string()))
+    })?;
+    acc.finish(spec.teacher.clone())
+}
+
+/// `teacher` standardised with `stats`; stats of another feature width are an error.
+pub fn standardized(teacher: TeacherInput, stats: TeacherStats) -> Result<TeacherInput> {
+    let dim = teacher.dims().map(|(_, d)| d);
+    if dim != Some(stats.dim()) {
+        return Err(TrainError::input(format!(
+            "the teacher stats have {} channels, the teacher gives {} per patch",
+            stats.dim(),
+            dim.unwrap_or(0)
+        )));
+    }
+    Ok(TeacherInput::Standardized(
+        Box::new(teacher),
+        Standardizer::new(stats)?,
+    ))
 }

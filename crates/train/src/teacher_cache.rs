@@ -33,6 +33,11 @@ const PREAMBLE: usize = 64;
 pub struct CacheKey {
     /// The teacher's kind and configuration, as the run describes it.
     pub teacher: serde_json::Value,
+    /// The teacher code's output version (e.g. `DepthPatchTeacher::OUTPUT_VERSION`): a cache
+    /// made by code that computed other features is stale. Files written before the field
+    /// existed read as 0.
+    #[serde(default)]
+    pub teacher_code: u64,
     /// P and d_t.
     pub patches: i64,
     pub dim: i64,
@@ -110,6 +115,17 @@ impl TeacherCache {
                 format!("no features for frame `{key}` (the cache is of another dataset?)"),
             )
         })?;
+        self.row(row)
+    }
+
+    /// The `[P, d_t]` features of row `row` (rows are in dataset order, `0..len()`).
+    pub fn row(&self, row: usize) -> Result<Tensor> {
+        if row >= self.len() {
+            return Err(cache_error(
+                &self.path,
+                format!("no row {row} of {}", self.len()),
+            ));
+        }
         let n = (self.patches * self.dim) as usize * 4;
         let at = PREAMBLE + row * n;
         Ok(Tensor::f_from_data_size(
@@ -173,6 +189,12 @@ impl TeacherCache {
             return Err(Unusable::Stale(format!(
                 "made by teacher {}, this run's is {}",
                 header.key.teacher, key.teacher
+            )));
+        }
+        if header.key.teacher_code != key.teacher_code {
+            return Err(Unusable::Stale(format!(
+                "made by teacher code of output version {}, this build's is {}",
+                header.key.teacher_code, key.teacher_code
             )));
         }
         if (header.key.patches, header.key.dim) != (key.patches, key.dim) {

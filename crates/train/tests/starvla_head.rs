@@ -177,10 +177,9 @@ fn a_missing_tensor_is_named_and_training_dropout_changes_the_velocity() {
     let ctx = c.head.context(&io["h_vlm"], Some(&io["mask"])).unwrap();
     let tb = io["t"].view([-1, 1, 1]);
     let noisy = &tb * &io["actions"] + (1.0 - &tb) * &io["noise"];
-    tch::manual_seed(0);
     let masks = c
         .head
-        .draw_dropout(3, 4)
+        .draw_dropout(3, 4, &mut policy::Rng::new(0))
         .unwrap()
         .expect("p = 0.2 draws masks");
     let train = c

@@ -43,6 +43,7 @@ fn key(ds: &LeRobotDataset, t: &PooledProjectionTeacher, seed: i64) -> CacheKey 
     let (patches, dim) = t.dims();
     CacheKey {
         teacher: serde_json::json!({"kind": "pooled_projection", "seed": seed}),
+        teacher_code: 1,
         patches,
         dim,
         dataset: dataset_fingerprint(ds).unwrap(),
@@ -143,6 +144,29 @@ fn a_cache_of_another_teacher_shape_or_dataset_is_rebuilt() {
         TeacherCache::open_or_build(&path, &key(&ds2, &b, 5), &r2, 0, &live(&b)).unwrap();
     assert!(status.built.unwrap().contains("another dataset"));
     assert_eq!(cache.len(), 14);
+}
+
+#[test]
+fn a_cache_of_an_older_teacher_code_version_is_rebuilt() {
+    let f = fixture("tcache-code");
+    let r = reader(&f.ds);
+    let path = f.dir.join("t.bin");
+    let t = PooledProjectionTeacher::new(2, 3, 8, 0).unwrap();
+    let old = key(&f.ds, &t, 0);
+    TeacherCache::build(&path, &old, &r, 0, &live(&t)).unwrap();
+    let new = CacheKey {
+        teacher_code: old.teacher_code + 1,
+        ..old.clone()
+    };
+    let (_, status) = TeacherCache::open_or_build(&path, &new, &r, 0, &live(&t)).unwrap();
+    assert_eq!(
+        status.built.as_deref(),
+        Some("stale: made by teacher code of output version 1, this build's is 2")
+    );
+    // rebuilt under the new version: the next run reuses it, the old version's key does not
+    let (_, status) = TeacherCache::open_or_build(&path, &new, &r, 0, &live(&t)).unwrap();
+    assert_eq!(status.built, None);
+    assert!(TeacherCache::open(&path, &old).is_err());
 }
 
 #[test]

@@ -167,8 +167,10 @@ fn random_policy(
     // inference never runs
     let mut pc = PolicyConfig::libero(DitConfig::preset(dit)?, (256, 64), d);
     pc.cameras = images as i64;
-    tch::manual_seed(0);
-    let policy = DualCotPolicy::new_in(&cfg, tokens, pc, device, kind)?;
+    let policy = {
+        let _rng = policy::rng::seed_global(0);
+        DualCotPolicy::new_in(&cfg, tokens, pc, device, kind)?
+    };
     let pixels = probe
         .pixel_values
         .ok_or_else(|| anyhow!("synthetic prompt without pixels"))?;
@@ -216,13 +218,17 @@ fn derive(base: &DualCotPolicy, cot: CotMode, kind: Kind) -> Result<(DualCotPoli
     config.cot = cot;
     // without queries every variable comes from `base`: skip the random init
     let skip = (cot == CotMode::None).then(models::nn::skip_init);
-    let policy = DualCotPolicy::new_in(
-        &base.vlm.config,
-        base.tokens.clone(),
-        config,
-        base.device(),
-        kind,
-    )?;
+    let policy = {
+        // the queries' init continues libtorch's seeded stream, no other thread's draws between
+        let _rng = policy::rng::lock_global();
+        DualCotPolicy::new_in(
+            &base.vlm.config,
+            base.tokens.clone(),
+            config,
+            base.device(),
+            kind,
+        )?
+    };
     drop(skip);
     let source = base.vs.variables();
     let mut fresh = Vec::new();

@@ -5,7 +5,7 @@
 
 use anyhow::Result;
 use models::bench::Timings;
-use policy::{DualCotPolicy, Observation};
+use policy::{DualCotPolicy, Observation, Rng};
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
@@ -58,22 +58,24 @@ impl<'a> Variant<'a> {
         })
     }
 
-    /// The action head: K/V of the VLM features once, then K Euler steps.
-    pub fn head(&self, features: &Features, obs: &[Observation]) -> Result<Tensor> {
+    /// The action head: the initial noise from `rng`, K/V of the VLM features once, then K
+    /// Euler steps.
+    pub fn head(&self, features: &Features, obs: &[Observation], rng: &mut Rng) -> Result<Tensor> {
         let obs = match self.ar_tokens {
             Some(_) => &obs[..1],
             None => obs,
         };
+        let noise = self.policy.noise(rng, obs.len() as i64)?;
         Ok(self
             .policy
-            .act(&features.hidden, features.mask.as_ref(), obs)?)
+            .act(&features.hidden, features.mask.as_ref(), obs, &noise)?)
     }
 
     /// The policy's own entry point for this variant (`predict` / `predict_ar_cot`).
-    pub fn predict(&self, obs: &[Observation]) -> Result<Tensor> {
+    pub fn predict(&self, obs: &[Observation], rng: &mut Rng) -> Result<Tensor> {
         Ok(match self.ar_tokens {
-            Some(tokens) => self.policy.predict_ar_cot(&obs[0], tokens)?.0,
-            None => self.policy.predict(obs)?,
+            Some(tokens) => self.policy.predict_ar_cot(&obs[0], tokens, rng)?.0,
+            None => self.policy.predict(obs, rng)?,
         })
     }
 }
@@ -109,7 +111,8 @@ fn run_once(v: &Variant, obs: &[Observation], device: Device) -> Result<(f64, f6
     let features = v.vlm(obs)?;
     sync(device);
     let mid = Instant::now();
-    let chunk = v.head(&features, obs)?;
+    // the noise's value does not matter here, only the work of drawing it
+    let chunk = v.head(&features, obs, &mut Rng::new(0))?;
     sync(device);
     let end = Instant::now();
     drop((chunk, features));
@@ -169,12 +172,10 @@ pub fn summarise(
 /// The chunk of the timed stages and of the policy's `predict` from the same seed: max |Δ|,
 /// and the sequence length the head cross-attended to.
 pub fn staged_vs_predict(v: &Variant, obs: &[Observation]) -> Result<(f64, i64)> {
-    const SEED: i64 = 1234;
-    tch::manual_seed(SEED);
+    const SEED: u64 = 1234;
     let features = v.vlm(obs)?;
-    let staged = v.head(&features, obs)?;
-    tch::manual_seed(SEED);
-    let whole = v.predict(obs)?;
+    let staged = v.head(&features, obs, &mut Rng::new(SEED))?;
+    let whole = v.predict(obs, &mut Rng::new(SEED))?;
     let diff = staged
         .f_to_kind(Kind::Float)?
         .f_sub(&whole.f_to_kind(Kind::Float)?)?

@@ -42,6 +42,17 @@ pub fn record_goal_demos(out: &Path) {
     assert!(status.success(), "dualcot sim record failed");
 }
 
+/// Goal-suite demonstrations ([`record_goal_demos`]) recorded once per test binary, into
+/// `tmp(name)` at the first call.
+pub fn goal_demos_once(name: &str) -> &'static Path {
+    static DATA: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    DATA.get_or_init(|| {
+        let d = tmp(name);
+        record_goal_demos(&d);
+        d
+    })
+}
+
 /// `dualcot serve --checkpoint DIR` on a free local port, returned once it accepts connections.
 pub fn serve(checkpoint: &Path) -> (Child, u16) {
     serve_with(checkpoint, &[])

@@ -191,10 +191,17 @@ fn teacher(
 ) -> Result<(i64, (i64, i64), bool)> {
     match &cfg.model.teacher {
         None => Ok((0, (1, 1), false)),
-        Some(TeacherSection::Depth { camera, patch }) => {
+        Some(TeacherSection::Depth { camera, patch, .. }) => {
             let (h, w) = frames.first().copied().unwrap_or((64, 64));
             let _ = camera;
             Ok((0, ((h as i64 / patch) * (w as i64 / patch), 1), false))
+        }
+        Some(TeacherSection::Pointmap { patch, normals, .. }) => {
+            let (h, w) = frames.first().copied().unwrap_or((64, 64));
+            let channels =
+                policy::pointmap_teacher::PointmapTeacher::channels(normals.unwrap_or(false));
+            let patches = (h as i64 / patch) * (w as i64 / patch);
+            Ok((0, (patches, channels * patch * patch), false))
         }
         Some(TeacherSection::Da3 {
             checkpoint,

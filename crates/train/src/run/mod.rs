@@ -4,16 +4,20 @@
 //! ([`aux_lm::aux_lm`]), the policy and its batch builder ([`model`]), the [`Trainer`]
 //! (optimizer, schedule, EMA; `--resume` continues from the newest checkpoint), the run's files
 //! ([`outputs::RunFiles`]), the loop ([`train_loop::train_loop`]: progress bar, JSONL metrics,
-//! periodic atomic checkpoints with PNG plots next to them), and the [`RunSummary`].
+//! periodic atomic checkpoints with PNG plots next to them), and the [`RunSummary`]. Before any
+//! of it, [`run_dir::prepare`] sees that a new run does not write over an earlier one and that a
+//! resumed one continues the same training ([`Start`]).
 
 mod aux_lm;
 mod dataset;
 pub(crate) mod model;
 mod outputs;
+mod run_dir;
 mod teacher;
 mod train_loop;
 
 pub use outputs::{METRICS_FILE, RUN_CONFIG_FILE};
+pub use run_dir::{Start, RESUMABLE, RUN_FILES};
 pub use train_loop::StepMemory;
 
 use crate::checkpoint::Checkpointer;
@@ -45,36 +49,42 @@ pub struct RunSummary {
     pub memory: Option<train_loop::StepMemory>,
 }
 
-pub fn run(cfg: &TrainConfig, resume: bool, device: Device, progress: bool) -> Result<RunSummary> {
-    run_on(cfg, resume, device, progress, Arc::new(Dist::single()))
+/// A whole run of `cfg` in one process; `start` says what to do with an output directory that
+/// holds a run already.
+pub fn run(cfg: &TrainConfig, start: Start, device: Device, progress: bool) -> Result<RunSummary> {
+    run_on(cfg, start, device, progress, Arc::new(Dist::single()))
 }
 
 /// As [`run`], as one rank of `dist` (see [`crate::ranks`]): every rank trains, rank 0 alone
 /// writes the run's files. Rank 0 prepares what the others then read from `output.dir` (the
 /// normalisation, the teacher cache, a pretrained aux LM) while they wait, so that directory
-/// must be one every rank sees, as the dataset is.
+/// must be one every rank sees, as the dataset is. Rank 0 alone checks (and with
+/// [`Start::Overwrite`] clears) that directory, before anything is written.
 pub fn run_on(
     cfg: &TrainConfig,
-    resume: bool,
+    start: Start,
     device: Device,
     progress: bool,
     dist: Arc<Dist>,
 ) -> Result<RunSummary> {
-    let start = Instant::now();
+    let started = Instant::now();
     let out = &cfg.output.dir;
     let main = dist.is_main();
     check_ranks(cfg, &dist)?;
     if main {
+        run_dir::prepare(cfg, start)?;
         std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
     }
+    let resume = start == Start::Resume;
     let checkpointer = Checkpointer::new(out, cfg.output.keep);
-    // rank 0 prepares (normalisation, teacher cache, aux LM) while the others wait
+    // rank 0 checks the output directory and prepares (normalisation, teacher cache, aux LM)
+    // while the others wait
     let preparation_barrier = || -> Result<()> {
         match dist.group() {
             Some(g) => g.barrier().map_err(|e| {
                 TrainError::input(format!(
-                    "while rank 0 prepares the run (normalisation, teacher cache, aux LM; \
-                     optim.dist_timeout_s = {} s): {}",
+                    "while rank 0 prepares the run (output directory, normalisation, teacher \
+                     cache, aux LM; optim.dist_timeout_s = {} s): {}",
                     cfg.optim.dist_timeout_s,
                     dist.explain(e)
                 ))
@@ -88,7 +98,7 @@ pub fn run_on(
 
     // data
     let data = RunData::open(cfg, resume, &checkpointer, main)?;
-    let teacher = RunTeacher::prepare(cfg, &data.ds, device, main)?;
+    let teacher = RunTeacher::prepare(cfg, &data.ds, device, main, data.resume_from.as_deref())?;
     let reader = dataset::reader(cfg, &data.ds, teacher.cameras)?;
 
     // VLM, aux LM, policy
@@ -125,13 +135,22 @@ pub fn run_on(
         resumed_total = state.extra["budget_total_steps"].as_u64();
         println!("resumed from {} at step {}", dir.display(), trainer.steps);
     }
-    let mut budget = Budget::new(cfg, start, &mut trainer, resumed_total);
+    let mut budget = Budget::new(cfg, started, &mut trainer, resumed_total);
     // copies of the policy for the other cores, made after a resume so they start from its weights
     trainer.spawn_replicas(cfg.optim.data_parallel, &vlm.config, device)?;
 
     // the run's files, written by rank 0
     let files = main
-        .then(|| RunFiles::write(cfg, &trainer.policy.config, preprocessor_json, checkpointer))
+        .then(|| {
+            let stats = teacher.stats.clone();
+            RunFiles::write(
+                cfg,
+                &trainer.policy.config,
+                preprocessor_json,
+                stats,
+                checkpointer,
+            )
+        })
         .transpose()?;
     let mut metrics = main
         .then(|| MetricsLog::open(&out.join(METRICS_FILE)))
@@ -170,7 +189,7 @@ pub fn run_on(
         steps: trainer.steps,
         final_loss: trainer.last_loss,
         checkpoint: end.checkpoint,
-        wall_seconds: start.elapsed().as_secs_f64(),
+        wall_seconds: started.elapsed().as_secs_f64(),
         teacher_cache: teacher.cache,
         memory: end.memory,
     })

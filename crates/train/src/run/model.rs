@@ -101,13 +101,16 @@ pub fn build_policy(
 ) -> Result<DualCotPolicy> {
     let aux_dim = aux.map_or(1, |a| a.width());
     let pc = policy_config(cfg, cot, dataset_dims(cfg, ds)?, teacher_dims, aux_dim)?;
-    tch::manual_seed(cfg.optim.seed as i64);
-    let policy = DualCotPolicy::new(
-        &vlm.config,
-        PromptTokens::from_tokenizer(&vlm.tokenizer)?,
-        pc,
-        device,
-    )?;
+    // the initial weights are libtorch's draws from the seed, whatever else runs in the process
+    let policy = {
+        let _rng = policy::rng::seed_global(cfg.optim.seed as i64);
+        DualCotPolicy::new(
+            &vlm.config,
+            PromptTokens::from_tokenizer(&vlm.tokenizer)?,
+            pc,
+            device,
+        )?
+    };
     if cfg.model.vlm_preset.is_none() {
         policy.load_vlm(&vlm.dir)?;
     }

@@ -1,14 +1,15 @@
 //! The run's files besides the metrics: `<out>/train_config.json` (the run config, the policy's
 //! and what it takes in, which every checkpoint carries as its `policy_config.json`), and the
-//! periodic checkpoints, each with the normalisation stats and the VLM's config, tokenizer and
-//! image processor exactly as training used them, so a checkpoint acts on its own.
+//! periodic checkpoints, each with the normalisation stats (and the teacher's, when its targets
+//! are standardised) and the VLM's config, tokenizer and image processor exactly as training used
+//! them, so a checkpoint acts on its own.
 
 use crate::checkpoint::{Checkpointer, SavedTensors};
 use crate::config::TrainConfig;
 use crate::trainer::Trainer;
 use crate::{Result, TrainError};
 use policy::PolicyConfig;
-use runtime::layout::{NORMALIZATION, PREPROCESSOR, TOKENIZER, VLM_CONFIG};
+use runtime::layout::{NORMALIZATION, PREPROCESSOR, TEACHER_STATS, TOKENIZER, VLM_CONFIG};
 use runtime::schema::InputSchema;
 use std::path::PathBuf;
 
@@ -27,12 +28,14 @@ pub struct RunFiles {
 
 impl RunFiles {
     /// Writes `<out>/train_config.json` for a policy of config `policy` and reads what its
-    /// checkpoints carry: the normalisation the run wrote, the VLM's config (a preset's when
+    /// checkpoints carry: the normalisation the run wrote, the teacher stats `teacher_stats`
+    /// (when the targets are standardised), the VLM's config (a preset's when
     /// `model.vlm_preset` is set), its tokenizer and `preprocessor_json`.
     pub fn write(
         cfg: &TrainConfig,
         policy: &PolicyConfig,
         preprocessor_json: Vec<u8>,
+        teacher_stats: Option<Vec<u8>>,
         checkpointer: Checkpointer,
     ) -> Result<Self> {
         let out = &cfg.output.dir;
@@ -58,12 +61,15 @@ impl RunFiles {
             Some(preset) => models::presets::qwen3_vl_json(preset)?.into_bytes(),
             None => read("config.json")?,
         };
-        let carried = vec![
+        let mut carried = vec![
             (VLM_CONFIG, vlm_config),
             (TOKENIZER, read("tokenizer.json")?),
             // the processor exactly as training used it
             (PREPROCESSOR, preprocessor_json),
         ];
+        if let Some(stats) = teacher_stats {
+            carried.push((TEACHER_STATS, stats));
+        }
         Ok(Self {
             checkpointer,
             config_json,
