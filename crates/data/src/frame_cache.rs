@@ -50,10 +50,6 @@ impl FrameCache {
         }
     }
 
-    pub fn capacity_bytes(&self) -> usize {
-        self.capacity_bytes
-    }
-
     fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
         // a panic elsewhere while holding the lock leaves a consistent map (every update is
         // completed before the guard drops), so keep using it

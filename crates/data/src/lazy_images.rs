@@ -77,10 +77,6 @@ impl LazyImages {
         *self.group_starts.last().unwrap_or(&0)
     }
 
-    pub fn has(&self, key: &str) -> bool {
-        self.leaves.contains_key(key)
-    }
-
     fn err(&self, message: String) -> DataError {
         DataError::Parquet {
             path: self.path.clone(),
