@@ -70,6 +70,21 @@ pub struct DemoArgs {
     /// Seed of training (initialisation, batches, noise) and of the evaluation episodes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Several seeds, one whole run each (recording, training, evaluation) in `<out>/seed-<s>`;
+    /// then every variant's success pooled over the seeds with intervals, and exact paired
+    /// tests on the episodes the variants shared (`sim compare`), also in `<out>/ablation.md`.
+    /// `--minutes` then budgets each seed's run.
+    #[arg(long, value_delimiter = ',', conflicts_with = "seed")]
+    pub seeds: Vec<u64>,
+    /// Visual-CoT teachers (`depth`, `pointmap`; a comma list): `visual` and `both` train once
+    /// per teacher, named `<cot>-<teacher>`, each with targets standardised per channel so
+    /// λ_vis weighs them alike. Default: the run config's teacher (`depth`, unstandardised),
+    /// variants named by their CoT alone.
+    #[arg(long, value_delimiter = ',')]
+    pub teachers: Vec<String>,
+    /// Suites recorded and evaluated (a comma list, or all).
+    #[arg(long, default_value = "all")]
+    pub suite: String,
     /// Where training and evaluation run: cpu, cuda, cuda:N.
     #[arg(long, default_value = "cpu")]
     pub device: String,
@@ -116,12 +131,76 @@ fn mode_name(mode: CotMode) -> &'static str {
     }
 }
 
-fn row_label(mode: CotMode) -> &'static str {
-    match mode {
-        CotMode::None => "w/o CoT",
-        CotMode::Visual => "+ visual CoT",
-        CotMode::Linguistic => "+ linguistic CoT",
-        CotMode::Both => "DualCoT (both)",
+/// One trained variant: a CoT mode and, for a visual stream under `--teachers`, its teacher.
+#[derive(Clone, Debug, PartialEq)]
+struct Variant {
+    mode: CotMode,
+    teacher: Option<String>,
+}
+
+impl Variant {
+    /// `none`, `both`, or `both-pointmap` under `--teachers`: its train-/report- directories.
+    fn name(&self) -> String {
+        match &self.teacher {
+            Some(t) => format!("{}-{t}", mode_name(self.mode)),
+            None => mode_name(self.mode).to_string(),
+        }
+    }
+
+    /// Table 4's row label.
+    fn label(&self) -> String {
+        let base = match self.mode {
+            CotMode::None => "w/o CoT",
+            CotMode::Visual => "+ visual CoT",
+            CotMode::Linguistic => "+ linguistic CoT",
+            CotMode::Both => "DualCoT (both)",
+        };
+        match &self.teacher {
+            Some(t) => format!("{base}, {t} teacher"),
+            None => base.to_string(),
+        }
+    }
+}
+
+/// The variants a demo trains: `both` alone, or Table 4's four with `--ablation`; with
+/// `--teachers` the visual-stream ones once per teacher.
+fn variants_of(ablation: bool, teachers: &[String]) -> Result<Vec<Variant>> {
+    for t in teachers {
+        teacher_override(t)?;
+    }
+    let modes: Vec<CotMode> = if ablation {
+        ABLATION.to_vec()
+    } else {
+        vec![CotMode::Both]
+    };
+    let mut out = Vec::new();
+    for mode in modes {
+        let visual = matches!(mode, CotMode::Visual | CotMode::Both);
+        if visual && !teachers.is_empty() {
+            out.extend(teachers.iter().map(|t| Variant {
+                mode,
+                teacher: Some(t.clone()),
+            }));
+        } else {
+            out.push(Variant {
+                mode,
+                teacher: None,
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// `model.teacher` for a `--teachers` name: the simulator's agent-view depth in 8-px patches,
+/// as raw depth or as the pointmap, both standardised.
+fn teacher_override(name: &str) -> Result<String> {
+    let camera = "camera = \"observation.images.depth\", patch = 8";
+    match name {
+        "depth" => Ok(format!(
+            "model.teacher={{ kind = \"depth\", {camera}, standardize = true }}"
+        )),
+        "pointmap" => Ok(format!("model.teacher={{ kind = \"pointmap\", {camera} }}")),
+        other => anyhow::bail!("--teachers: unknown teacher `{other}` (known: depth, pointmap)"),
     }
 }
 
@@ -192,15 +271,107 @@ fn why_not_reused(demos: &Path, record: &crate::sim_record::RecordArgs) -> Optio
 pub fn run(args: &DemoArgs) -> Result<()> {
     let start = Instant::now();
     let device = models::pipeline::parse_device(&args.device)?;
+    if !(args.minutes.is_finite() && args.minutes >= 0.0) {
+        anyhow::bail!(
+            "--minutes must be a number of minutes >= 0, got {}",
+            args.minutes
+        );
+    }
+    let variants = variants_of(args.ablation, &args.teachers)?;
+    let suites = sim::Suite::parse_list(&args.suite)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("creating {}", args.out.display()))?;
     // the run config and VLM files travel inside the binary: the demo runs from any directory
     let assets = crate::assets::write_demo_assets(&args.out)?;
-    let variants: Vec<CotMode> = if args.ablation {
-        ABLATION.to_vec()
-    } else {
-        vec![CotMode::Both]
-    };
+    if args.seeds.is_empty() {
+        let run = run_seed(
+            args, &assets, &variants, &suites, device, args.seed, &args.out,
+        )?;
+        run.print(args, start.elapsed().as_secs_f64());
+        if args.json {
+            println!("{}", run.json(start.elapsed().as_secs_f64()));
+        }
+        return Ok(());
+    }
+    let mut runs = Vec::new();
+    for (k, &seed) in args.seeds.iter().enumerate() {
+        println!("\n=== seed {seed} ({} of {}) ===", k + 1, args.seeds.len());
+        let out = args.out.join(format!("seed-{seed}"));
+        let run = run_seed(args, &assets, &variants, &suites, device, seed, &out)?;
+        run.print(args, run.wall_seconds);
+        runs.push(run);
+    }
+    let ablation = sim::Ablation::new(
+        runs.iter()
+            .flat_map(|r| {
+                r.results
+                    .iter()
+                    .map(move |v| (v.variant.name(), r.seed, v.report.clone()))
+            })
+            .collect(),
+    )?;
+    let pairs = ablation.default_pairs();
+    let md = ablation.markdown(&pairs)?;
+    let wall = start.elapsed().as_secs_f64();
+    println!(
+        "\n=== {} seeds ({}) pooled ===\n\n{md}\nper-seed reports in {}/seed-*/report-*; wall time {:.1} min",
+        args.seeds.len(),
+        args.seeds
+            .iter()
+            .map(u64::to_string)
+            .collect::<Vec<_>>()
+            .join(", "),
+        args.out.display(),
+        wall / 60.0
+    );
+    let path = args.out.join("ablation.md");
+    std::fs::write(&path, &md).with_context(|| format!("writing {}", path.display()))?;
+    if args.json {
+        let seeds: Vec<serde_json::Value> = runs.iter().map(|r| r.json(r.wall_seconds)).collect();
+        let json = serde_json::json!({
+            "seeds": seeds,
+            "pooled": ablation.json(&pairs)?,
+            "wall_seconds": wall,
+        });
+        println!("{json}");
+    }
+    Ok(())
+}
+
+/// One trained and evaluated variant of a seed's run.
+struct VariantResult {
+    variant: Variant,
+    rates: Rates,
+    report: sim::EvalReport,
+    steps: Option<u64>,
+}
+
+/// One seed's run: every variant, the expert and the random policy on the same episodes.
+struct SeedRun {
+    seed: u64,
+    out: PathBuf,
+    eval_seed: u64,
+    results: Vec<VariantResult>,
+    expert: Rates,
+    random: Rates,
+    /// The cot = both checkpoint (the first teacher's under `--teachers`).
+    checkpoint: Option<PathBuf>,
+    wall_seconds: f64,
+}
+
+/// Records (or reuses) the demonstrations of `seed` in `out/demos`, trains and evaluates every
+/// variant there, and evaluates the expert and a random policy on the same episodes.
+fn run_seed(
+    args: &DemoArgs,
+    assets: &crate::assets::DemoAssets,
+    variants: &[Variant],
+    suites: &[sim::Suite],
+    device: tch::Device,
+    seed: u64,
+    out: &Path,
+) -> Result<SeedRun> {
+    let start = Instant::now();
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let per_variant = if args.jobs <= 1 {
         2 * variants.len()
     } else {
@@ -216,11 +387,15 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         );
     };
 
-    let demos = args.out.join("demos");
-    let defaults =
-        crate::sim_record::RecordArgs::new(&demos, "all", args.episodes_per_task, args.resolution);
+    let demos = out.join("demos");
+    let defaults = crate::sim_record::RecordArgs::new(
+        &demos,
+        &args.suite,
+        args.episodes_per_task,
+        args.resolution,
+    );
     let record = crate::sim_record::RecordArgs {
-        seed: args.seed,
+        seed,
         noise: args.noise.unwrap_or(defaults.noise),
         yaw_noise: args.yaw_noise.unwrap_or(defaults.yaw_noise),
         drift: args.drift.unwrap_or(defaults.drift),
@@ -249,7 +424,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
 
     // Episode e of the evaluation starts from initial state (seed + e) mod 50; the
     // demonstrations used 0..episodes_per_task, so evaluate on the states after them.
-    let eval_seed = args.seed + args.episodes_per_task as u64;
+    let eval_seed = seed + args.episodes_per_task as u64;
     if args.episodes_per_task + args.eval_episodes > sim::INIT_STATES {
         println!(
             "      note: {} demonstrations + {} evaluation episodes per task exceed the {} initial \
@@ -260,6 +435,7 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         );
     }
     let eval = sim::EvalConfig {
+        suites: suites.to_vec(),
         episodes_per_task: args.eval_episodes,
         seed: eval_seed,
         replan: args.replan,
@@ -273,12 +449,6 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         ..sim::EvalConfig::default()
     };
     let budgeted = args.minutes > 0.0;
-    if !(args.minutes.is_finite() && args.minutes >= 0.0) {
-        anyhow::bail!(
-            "--minutes must be a number of minutes >= 0, got {}",
-            args.minutes
-        );
-    }
     // minutes left for training (`optim.minutes`) when it starts
     let training_minutes = || -> Result<Option<f64>> {
         if !budgeted {
@@ -297,19 +467,21 @@ pub fn run(args: &DemoArgs) -> Result<()> {
     };
     // a variant's training's config overrides; each trains anew into train-<variant>, whose
     // earlier run (checkpoints, metrics, aux LM) it removes first (`Start::Overwrite`)
-    let fresh_training = |mode: CotMode, minutes: Option<f64>, steps: u64| -> Result<Vec<String>> {
-        let name = mode_name(mode);
+    let fresh_training = |v: &Variant, minutes: Option<f64>, steps: u64| -> Result<Vec<String>> {
         let mut o = vec![
             format!("data.dataset={}", demos.display()),
             format!(
                 "output.dir={}",
-                args.out.join(format!("train-{name}")).display()
+                out.join(format!("train-{}", v.name())).display()
             ),
             format!("optim.steps={steps}"),
-            format!("optim.seed={}", args.seed),
-            format!("model.cot={name}"),
+            format!("optim.seed={seed}"),
+            format!("model.cot={}", mode_name(v.mode)),
             format!("model.vlm={}", assets.vlm.display()),
         ];
+        if let Some(t) = &v.teacher {
+            o.push(teacher_override(t)?);
+        }
         if let Some(m) = minutes {
             o.push(format!("optim.minutes={m:.3}"));
         }
@@ -321,19 +493,24 @@ pub fn run(args: &DemoArgs) -> Result<()> {
         Ok(o)
     };
     let config_path = assets.config.clone();
-    // `both` trains first: with a budget it takes what fits and every other variant then trains
-    // as many steps as it did; without one every variant trains exactly --steps.
-    let mut order = variants.clone();
-    order.sort_by_key(|m| *m != CotMode::Both);
-    let both_dir = args.out.join("train-both");
-    let mut results: Vec<(CotMode, Rates)> = Vec::new();
+    // the first `both` trains first: with a budget it takes what fits and every other variant
+    // then trains as many steps as it did; without one every variant trains exactly --steps.
+    let mut order = variants.to_vec();
+    let lead = order.iter().position(|v| v.mode == CotMode::Both);
+    if let Some(i) = lead {
+        let first = order.remove(i);
+        order.insert(0, first);
+    }
+    let lead = lead.map(|_| order[0].clone());
+    let trained_dir = |v: &Variant| out.join(format!("train-{}", v.name()));
+    let mut results: Vec<(Variant, sim::EvalReport)> = Vec::new();
     if args.jobs <= 1 {
         let mut steps = args.steps;
-        for &mode in &order {
-            let name = mode_name(mode);
-            let minutes = match mode {
-                CotMode::Both => training_minutes()?,
-                _ => None,
+        for v in &order {
+            let name = v.name();
+            let minutes = match Some(v) == lead.as_ref() {
+                true => training_minutes()?,
+                false => None,
             };
             next(format!(
                 "training cot = {name}, {} (aux LM pretraining first when the linguistic stream is on)",
@@ -345,10 +522,10 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             ));
             let cfg = train::config::TrainConfig::load(
                 &config_path,
-                &fresh_training(mode, minutes, steps)?,
+                &fresh_training(v, minutes, steps)?,
             )?;
             let summary = train::run::run(&cfg, train::run::Start::Overwrite, device, !args.json)?;
-            if mode == CotMode::Both {
+            if Some(v) == lead.as_ref() {
                 steps = summary.steps;
             }
             println!(
@@ -365,8 +542,8 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             // sampling from the evaluation's seed, as `sim eval --policy` does
             let mut trained = CheckpointPolicy::load(&cfg.output.dir, device, kind, eval.seed)?;
             let report = sim::evaluate(&mut trained, &eval)?;
-            sim::write_report(&report, &args.out.join(format!("report-{name}")))?;
-            results.push((mode, Rates::of(&report)));
+            sim::write_report(&report, &out.join(format!("report-{name}")))?;
+            results.push((v.clone(), report));
         }
     } else {
         next(format!(
@@ -384,100 +561,132 @@ pub fn run(args: &DemoArgs) -> Result<()> {
             }
         ));
         let exe = std::env::current_exe().context("locating the dualcot binary")?;
+        let children = Children {
+            exe: &exe,
+            config: &config_path,
+            args,
+            out,
+            eval_seed: eval.seed,
+        };
         let mut first = Vec::new();
         let mut steps = args.steps;
-        if budgeted {
+        if let (true, Some(lead)) = (budgeted, &lead) {
             // a failure here stops the run before the others train
-            let o = fresh_training(CotMode::Both, training_minutes()?, steps)?;
-            let r = variant_in_children(&exe, &config_path, &o, CotMode::Both, args, eval.seed)?;
-            steps = trained_steps(&both_dir).unwrap_or(steps);
-            first.push((CotMode::Both, Ok(r)));
-            order.retain(|m| *m != CotMode::Both);
+            let o = fresh_training(lead, training_minutes()?, steps)?;
+            let r = children.variant(&o, lead)?;
+            steps = trained_steps(&trained_dir(lead)).unwrap_or(steps);
+            first.push((lead.clone(), Ok(r)));
+            order.remove(0);
         }
         let queue = std::sync::Mutex::new(order);
         let done = std::sync::Mutex::new(first);
         std::thread::scope(|scope| {
             for _ in 0..args.jobs.min(variants.len()) {
                 scope.spawn(|| loop {
-                    let Some(mode) = queue.lock().map(|mut q| q.pop()).ok().flatten() else {
+                    let Some(v) = queue.lock().map(|mut q| q.pop()).ok().flatten() else {
                         return;
                     };
-                    let r = fresh_training(mode, None, steps).and_then(|o| {
-                        variant_in_children(&exe, &config_path, &o, mode, args, eval.seed)
-                    });
+                    let r = fresh_training(&v, None, steps).and_then(|o| children.variant(&o, &v));
                     if let Ok(mut d) = done.lock() {
-                        d.push((mode, r));
+                        d.push((v, r));
                     }
                 });
             }
         });
-        for (mode, r) in done.into_inner().unwrap_or_default() {
-            results.push((mode, r?));
+        for (v, r) in done.into_inner().unwrap_or_default() {
+            results.push((v, r?));
         }
     }
-    results.sort_by_key(|(m, _)| variants.iter().position(|v| v == m));
-    let both_checkpoint = results
-        .iter()
-        .any(|(m, _)| *m == CotMode::Both)
-        .then(|| runtime::checkpoint::resolve(&both_dir))
+    results.sort_by_key(|(v, _)| variants.iter().position(|x| x == v));
+    let checkpoint = lead
+        .as_ref()
+        .map(|v| runtime::checkpoint::resolve(&trained_dir(v)))
         .transpose()?;
     next("evaluating the scripted expert and a random policy".into());
     let expert = sim::evaluate(sim::make_policy("expert", eval.seed)?.as_mut(), &eval)?;
     let random = sim::evaluate(sim::make_policy("random", eval.seed)?.as_mut(), &eval)?;
-    let wall = start.elapsed().as_secs_f64();
+    Ok(SeedRun {
+        seed,
+        out: out.to_path_buf(),
+        eval_seed,
+        results: results
+            .into_iter()
+            .map(|(variant, report)| VariantResult {
+                steps: trained_steps(&trained_dir(&variant)),
+                rates: Rates::of(&report),
+                variant,
+                report,
+            })
+            .collect(),
+        expert: Rates::of(&expert),
+        random: Rates::of(&random),
+        checkpoint,
+        wall_seconds: start.elapsed().as_secs_f64(),
+    })
+}
 
-    println!(
-        "\nSuccess rate (%) on the embedded benchmark, {} episodes per task from initial states \
-         {}.. (mod {}), a new chunk every {} actions{}, seed {}:\n",
-        args.eval_episodes,
-        eval.seed % sim::INIT_STATES as u64,
-        sim::INIT_STATES,
-        args.replan,
-        args.ensemble
-            .map_or_else(String::new, |d| format!(" (temporal ensemble, decay {d})")),
-        args.seed
-    );
-    let (expert, random) = (Rates::of(&expert), Rates::of(&random));
-    let mut rows = vec![("scripted expert", &expert), ("random", &random)];
-    rows.extend(results.iter().map(|(m, r)| (row_label(*m), r)));
-    print!("{}", table(&rows));
-    println!("\nEpisodes solved, and the success rate's 95 % interval (Wilson, %):\n");
-    print!("{}", interval_table(&rows));
-    // a blank line ends the markdown table
-    println!();
-    for (mode, r) in &results {
-        println!("{}", versus_random(row_label(*mode), r, &random));
-    }
-    for (mode, r) in &results {
-        for (suite, counts) in &r.chains {
-            println!("{}", chain_line(row_label(*mode), suite, counts));
+impl SeedRun {
+    /// The seed's tables: success per suite (Table 4's layout), the intervals, each variant
+    /// against random, and where `long`'s chains of sub-tasks break.
+    fn print(&self, args: &DemoArgs, wall_seconds: f64) {
+        println!(
+            "\nSuccess rate (%) on the embedded benchmark, {} episodes per task from initial states \
+             {}.. (mod {}), a new chunk every {} actions{}, seed {}:\n",
+            args.eval_episodes,
+            self.eval_seed % sim::INIT_STATES as u64,
+            sim::INIT_STATES,
+            args.replan,
+            args.ensemble
+                .map_or_else(String::new, |d| format!(" (temporal ensemble, decay {d})")),
+            self.seed
+        );
+        let labels: Vec<String> = self.results.iter().map(|r| r.variant.label()).collect();
+        let mut rows = vec![("scripted expert", &self.expert), ("random", &self.random)];
+        rows.extend(
+            labels
+                .iter()
+                .zip(&self.results)
+                .map(|(l, r)| (l.as_str(), &r.rates)),
+        );
+        print!("{}", table(&rows));
+        println!("\nEpisodes solved, and the success rate's 95 % interval (Wilson, %):\n");
+        print!("{}", interval_table(&rows));
+        // a blank line ends the markdown table
+        println!();
+        for (label, r) in labels.iter().zip(&self.results) {
+            println!("{}", versus_random(label, &r.rates, &self.random));
         }
+        for (label, r) in labels.iter().zip(&self.results) {
+            for (suite, counts) in &r.rates.chains {
+                println!("{}", chain_line(label, suite, counts));
+            }
+        }
+        println!(
+            "\nreports in {}/report-*; wall time {:.1} min",
+            self.out.display(),
+            wall_seconds / 60.0
+        );
     }
-    println!(
-        "\nreports in {}/report-*; wall time {:.1} min",
-        args.out.display(),
-        wall / 60.0
-    );
-    if args.json {
-        let variants: serde_json::Map<String, serde_json::Value> = results
+
+    fn json(&self, wall_seconds: f64) -> serde_json::Value {
+        let variants: serde_json::Map<String, serde_json::Value> = self
+            .results
             .iter()
-            .map(|(m, r)| {
-                let mut v = r.json();
-                v["steps"] =
-                    trained_steps(&args.out.join(format!("train-{}", mode_name(*m)))).into();
-                (mode_name(*m).to_string(), v)
+            .map(|r| {
+                let mut v = r.rates.json();
+                v["steps"] = r.steps.into();
+                (r.variant.name(), v)
             })
             .collect();
-        let json = serde_json::json!({
+        serde_json::json!({
+            "seed": self.seed,
             "variants": variants,
-            "expert": expert.json(),
-            "random": random.json(),
-            "wall_seconds": wall,
-            "checkpoint": both_checkpoint,
-        });
-        println!("{json}");
+            "expert": self.expert.json(),
+            "random": self.random.json(),
+            "wall_seconds": wall_seconds,
+            "checkpoint": self.checkpoint,
+        })
     }
-    Ok(())
 }
 
 /// The step of a training output directory's newest checkpoint (what the budget let it train).
@@ -561,78 +770,88 @@ fn chain_line(label: &str, suite: &str, c: &sim::ChainCounts) -> String {
     format!("{label} on {suite}: {}", links.join(", "))
 }
 
-/// One variant as `dualcot train` then `dualcot sim eval --json` child processes on one thread
-/// each; their output is kept in the variant's directory.
-fn variant_in_children(
-    exe: &Path,
-    config: &Path,
-    overrides: &[String],
-    mode: CotMode,
-    args: &DemoArgs,
+/// What a variant trained and evaluated in child processes needs: the binary, the run config,
+/// the demo's arguments, the seed's directory and its evaluation seed.
+struct Children<'a> {
+    exe: &'a Path,
+    config: &'a Path,
+    args: &'a DemoArgs,
+    out: &'a Path,
     eval_seed: u64,
-) -> Result<Rates> {
-    let name = mode_name(mode);
-    let run = |what: &str, cmd: &mut std::process::Command| -> Result<String> {
-        let out = cmd
-            .env("OMP_NUM_THREADS", "1")
-            .output()
-            .with_context(|| format!("starting {what} for cot = {name}"))?;
-        let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-        let log = args.out.join(format!("{what}-{name}.log"));
-        let _ = std::fs::write(
-            &log,
-            format!("{stdout}\n{}", String::from_utf8_lossy(&out.stderr)),
+}
+
+impl Children<'_> {
+    /// One variant as `dualcot train` then `dualcot sim eval` child processes on one thread
+    /// each; their output is kept in the seed's directory.
+    fn variant(&self, overrides: &[String], v: &Variant) -> Result<sim::EvalReport> {
+        let (args, out) = (self.args, self.out);
+        let name = v.name();
+        let run = |what: &str, cmd: &mut std::process::Command| -> Result<String> {
+            let output = cmd
+                .env("OMP_NUM_THREADS", "1")
+                .output()
+                .with_context(|| format!("starting {what} for cot = {name}"))?;
+            let stdout = String::from_utf8_lossy(&output.stdout).into_owned();
+            let log = out.join(format!("{what}-{name}.log"));
+            let _ = std::fs::write(
+                &log,
+                format!("{stdout}\n{}", String::from_utf8_lossy(&output.stderr)),
+            );
+            anyhow::ensure!(
+                output.status.success(),
+                "{what} for cot = {name} failed; its output is in {}",
+                log.display()
+            );
+            Ok(stdout)
+        };
+        let mut train = std::process::Command::new(self.exe);
+        // a new run: an earlier demo's in the same directory is removed first
+        train
+            .args(["train", "--quiet", "--overwrite", "--config"])
+            .arg(self.config);
+        for o in overrides {
+            train.args(["--set", o]);
+        }
+        let stdout = run("train", &mut train)?;
+        println!(
+            "      cot = {name}: {}",
+            stdout.lines().last().unwrap_or("trained")
         );
-        anyhow::ensure!(
-            out.status.success(),
-            "{what} for cot = {name} failed; its output is in {}",
-            log.display()
+        let mut eval = std::process::Command::new(self.exe);
+        eval.args(["sim", "eval", "--policy"])
+            .arg(out.join(format!("train-{name}")))
+            .args(["--suite", &args.suite])
+            .args(["--episodes", &args.eval_episodes.to_string()])
+            .args(["--seed", &self.eval_seed.to_string()])
+            .args(["--replan", &args.replan.to_string()])
+            .args(["--batch", &EVAL_BATCH.to_string()])
+            .args(["--res", &args.resolution.to_string()])
+            .arg("--out")
+            .arg(out.join(format!("report-{name}")));
+        if let Some(decay) = args.ensemble {
+            eval.args(["--ensemble", &decay.to_string()]);
+        }
+        if let Some(m) = args.eval_max_steps {
+            eval.args(["--max-steps", &m.to_string()]);
+        }
+        run("eval", &mut eval)?;
+        // the full report, not the printed summary: it has the episodes the tests pair up
+        let path = out.join(format!("report-{name}/report.json"));
+        let text = std::fs::read_to_string(&path).with_context(|| {
+            format!("cot = {name}: reading the evaluation's {}", path.display())
+        })?;
+        let report: sim::EvalReport = serde_json::from_str(&text).with_context(|| {
+            format!(
+                "cot = {name}: {} is not an evaluation report",
+                path.display()
+            )
+        })?;
+        println!(
+            "      cot = {name}: {:.1} % overall",
+            100.0 * report.overall
         );
-        Ok(stdout)
-    };
-    let mut train = std::process::Command::new(exe);
-    // a new run: an earlier demo's in the same directory is removed first
-    train
-        .args(["train", "--quiet", "--overwrite", "--config"])
-        .arg(config);
-    for o in overrides {
-        train.args(["--set", o]);
+        Ok(report)
     }
-    let stdout = run("train", &mut train)?;
-    println!(
-        "      cot = {name}: {}",
-        stdout.lines().last().unwrap_or("trained")
-    );
-    let mut eval = std::process::Command::new(exe);
-    eval.args(["sim", "eval", "--policy"])
-        .arg(args.out.join(format!("train-{name}")))
-        .args(["--episodes", &args.eval_episodes.to_string()])
-        .args(["--seed", &eval_seed.to_string()])
-        .args(["--replan", &args.replan.to_string()])
-        .args(["--batch", &EVAL_BATCH.to_string()])
-        .args(["--res", &args.resolution.to_string()])
-        .arg("--out")
-        .arg(args.out.join(format!("report-{name}")));
-    if let Some(decay) = args.ensemble {
-        eval.args(["--ensemble", &decay.to_string()]);
-    }
-    if let Some(m) = args.eval_max_steps {
-        eval.args(["--max-steps", &m.to_string()]);
-    }
-    run("eval", &mut eval)?;
-    // the full report, not the printed summary: it has the episode counts the intervals need
-    let path = args.out.join(format!("report-{name}/report.json"));
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("cot = {name}: reading the evaluation's {}", path.display()))?;
-    let report: sim::EvalReport = serde_json::from_str(&text).with_context(|| {
-        format!(
-            "cot = {name}: {} is not an evaluation report",
-            path.display()
-        )
-    })?;
-    let rates = Rates::of(&report);
-    println!("      cot = {name}: {:.1} % overall", 100.0 * rates.overall);
-    Ok(rates)
 }
 
 #[cfg(test)]
@@ -655,6 +874,40 @@ mod tests {
             overall,
             chains: vec![],
         }
+    }
+
+    #[test]
+    fn teachers_multiply_the_visual_stream_variants() {
+        let names = |ablation: bool, teachers: &[&str]| -> Vec<String> {
+            let teachers: Vec<String> = teachers.iter().map(|t| t.to_string()).collect();
+            variants_of(ablation, &teachers)
+                .unwrap()
+                .iter()
+                .map(Variant::name)
+                .collect()
+        };
+        assert_eq!(names(true, &[]), ["none", "visual", "linguistic", "both"]);
+        assert_eq!(
+            names(true, &["depth", "pointmap"]),
+            [
+                "none",
+                "visual-depth",
+                "visual-pointmap",
+                "linguistic",
+                "both-depth",
+                "both-pointmap"
+            ]
+        );
+        assert_eq!(names(false, &["pointmap"]), ["both-pointmap"]);
+        assert_eq!(names(false, &[]), ["both"]);
+        let both = Variant {
+            mode: CotMode::Both,
+            teacher: Some("pointmap".into()),
+        };
+        assert_eq!(both.label(), "DualCoT (both), pointmap teacher");
+        assert!(teacher_override("depth")
+            .unwrap()
+            .contains("standardize = true"));
     }
 
     #[test]

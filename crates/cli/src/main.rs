@@ -20,6 +20,7 @@ mod doctor;
 mod explain_cmd;
 mod init_cmd;
 mod probe_cmd;
+mod probe_position;
 mod serve_cmd;
 mod sim_cmd;
 mod sim_policy;

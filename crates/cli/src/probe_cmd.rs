@@ -1,4 +1,5 @@
-//! `dualcot probe train | eval`: the depth probe on a checkpoint's frozen H_vis (inspect::probe).
+//! `dualcot probe train | eval`: the depth probe on a checkpoint's frozen H_vis (inspect::probe);
+//! `probe position` is in `probe_position`.
 
 use anyhow::{bail, Context, Result};
 use data::dataset::LeRobotDataset;
@@ -15,6 +16,9 @@ pub enum ProbeCommand {
     Train(TrainArgs),
     /// Score a trained probe and the constant-depth baselines on a dataset.
     Eval(EvalArgs),
+    /// Read the 3-D position of the object an instruction names from checkpoints' frozen
+    /// H_vis and image tokens with a linear probe, on the simulator's expert episodes.
+    Position(crate::probe_position::PositionArgs),
 }
 
 #[derive(clap::Args)]
@@ -96,6 +100,7 @@ pub fn run(cmd: ProbeCommand) -> Result<()> {
     match cmd {
         ProbeCommand::Train(args) => train(&args),
         ProbeCommand::Eval(args) => eval(&args),
+        ProbeCommand::Position(args) => crate::probe_position::run(&args),
     }
 }
 

@@ -102,6 +102,21 @@ pub enum SimCommand {
     Record(crate::sim_record::RecordArgs),
     /// List the suites and their tasks.
     Tasks,
+    /// Compare the variants evaluated under a run directory (`<DIR>/seed-<s>/report-<variant>/
+    /// report.json`, as `demo --ablation --seeds` writes it): success per seed and pooled over
+    /// seeds with 95 % Wilson intervals, and one-sided exact McNemar tests on the episodes two
+    /// variants both played, pooled over their seeds.
+    Compare {
+        dir: PathBuf,
+        /// A comparison `A:B` (is A above B?); repeatable. Default: each visual-stream variant
+        /// against `none`, each two-stream variant against `linguistic`, and each teacher
+        /// against the first, per stream.
+        #[arg(long = "pair", value_name = "A:B")]
+        pairs: Vec<String>,
+        /// Also write the tables to this markdown file.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Rendered steps per second (one core, both cameras, RGB + depth).
     Bench {
         #[arg(long, default_value_t = 64)]
@@ -243,6 +258,28 @@ pub fn run(cmd: SimCommand) -> Result<()> {
                 for t in s.tasks() {
                     println!("  {:>2}  {}", t.index, t.instruction);
                 }
+            }
+            Ok(())
+        }
+        SimCommand::Compare { dir, pairs, out } => {
+            let ablation = sim::Ablation::load(&dir)?;
+            let pairs = if pairs.is_empty() {
+                ablation.default_pairs()
+            } else {
+                pairs
+                    .iter()
+                    .map(|p| {
+                        p.split_once(':')
+                            .map(|(a, b)| (a.to_string(), b.to_string()))
+                            .with_context(|| format!("--pair {p:?}: expected A:B"))
+                    })
+                    .collect::<Result<_>>()?
+            };
+            let md = ablation.markdown(&pairs)?;
+            print!("{md}");
+            if let Some(out) = out {
+                std::fs::write(&out, &md).with_context(|| format!("writing {}", out.display()))?;
+                println!("\nwrote {}", out.display());
             }
             Ok(())
         }

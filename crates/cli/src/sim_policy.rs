@@ -90,7 +90,7 @@ fn policy_error(message: &str) -> SimError {
     }
 }
 
-fn to_image(img: &Option<SimRgb>) -> Result<image::RgbImage, SimError> {
+pub fn to_image(img: &Option<SimRgb>) -> Result<image::RgbImage, SimError> {
     let img = img
         .as_ref()
         .ok_or_else(|| policy_error("the checkpoint policy needs camera images"))?;

@@ -9,6 +9,26 @@ use common::{dualcot, tmp};
 use std::path::Path;
 use std::process::Command;
 
+/// The smoke sizes: one demonstration and one evaluation episode per task, 2 training steps.
+const SMOKE: &[&str] = &[
+    "--episodes-per-task",
+    "1",
+    "--resolution",
+    "64",
+    "--steps",
+    "2",
+    "--eval-episodes",
+    "1",
+    "--eval-max-steps",
+    "6",
+    "--set",
+    "model.aux_pretrain_steps=2",
+    "--set",
+    "optim.batch_size=2",
+    "--set",
+    "optim.warmup_steps=1",
+];
+
 /// Runs `dualcot demo --json` at smoke sizes with `extra` arguments; returns its stdout after
 /// checking the tables it prints.
 fn smoke_demo(out: &Path, extra: &[&str]) -> String {
@@ -22,24 +42,7 @@ fn smoke_demo_with(mut cmd: Command, extra: &[&str]) -> String {
     let output = cmd
         .arg("--json")
         .args(extra)
-        .args([
-            "--episodes-per-task",
-            "1",
-            "--resolution",
-            "64",
-            "--steps",
-            "2",
-            "--eval-episodes",
-            "1",
-            "--eval-max-steps",
-            "6",
-            "--set",
-            "model.aux_pretrain_steps=2",
-            "--set",
-            "optim.batch_size=2",
-            "--set",
-            "optim.warmup_steps=1",
-        ])
+        .args(SMOKE)
         .output()
         .expect("run dualcot demo");
     let stdout = String::from_utf8_lossy(&output.stdout);
@@ -175,6 +178,121 @@ fn reevaluation_reproduces_the_demo(stdout: &str, out: &Path) {
     assert!(
         report.contains("against `random`, one-sided Fisher exact p: spatial "),
         "{report}"
+    );
+}
+
+#[test]
+fn demo_over_seeds_and_teachers_pools_them_and_pairs_their_episodes() {
+    let out = tmp("demo-smoke-seeds");
+    let output = dualcot()
+        .arg("demo")
+        .arg("--out")
+        .arg(&out)
+        .args(["--json", "--seeds", "3,4", "--teachers", "depth,pointmap"])
+        .args(["--suite", "spatial"])
+        .args(SMOKE)
+        .output()
+        .expect("run dualcot demo");
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    assert!(
+        output.status.success(),
+        "demo failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let json: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    let names = ["both-depth", "both-pointmap"];
+    for (k, seed) in [3u64, 4].iter().enumerate() {
+        let run = &json["seeds"][k];
+        assert_eq!(run["seed"].as_u64(), Some(*seed));
+        let dir = out.join(format!("seed-{seed}"));
+        // each seed records its own spatial demonstrations
+        let rec: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.join("demos/meta/recording.json")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!(
+            (rec["seed"].as_u64(), rec["suite"].as_str()),
+            (Some(*seed), Some("spatial"))
+        );
+        for name in names {
+            let v = &run["variants"][name];
+            assert!(
+                v["suites"]["spatial"].as_f64().is_some() && v["suites"]["object"].is_null(),
+                "{v}"
+            );
+            assert_eq!(v["steps"].as_u64(), Some(2), "{name}");
+            assert!(dir.join(format!("report-{name}/report.json")).is_file());
+            // the teacher each variant names, its targets standardised
+            let cfg: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(dir.join(format!("train-{name}/train_config.json")))
+                    .unwrap(),
+            )
+            .unwrap();
+            let teacher = &cfg["train"]["model"]["teacher"];
+            assert_eq!(
+                teacher["kind"].as_str(),
+                name.strip_prefix("both-"),
+                "{teacher}"
+            );
+            assert!(
+                dir.join(format!("train-{name}/teacher_stats.json"))
+                    .is_file(),
+                "{name}"
+            );
+        }
+    }
+    // pooled: 6 spatial tasks x 1 episode x 2 seeds, paired pointmap against depth
+    let test = &json["pooled"]["tests"][0];
+    assert_eq!(
+        (test["a"].as_str(), test["b"].as_str()),
+        (Some("both-pointmap"), Some("both-depth"))
+    );
+    let all = &test["all"];
+    let total: u64 = ["only_a", "only_b", "both", "neither"]
+        .iter()
+        .map(|k| all[k].as_u64().unwrap())
+        .sum();
+    assert_eq!(total, 12, "{all}");
+    assert_eq!(
+        json["pooled"]["variants"]["both-depth"]["suites"]["spatial"]["episodes"],
+        12
+    );
+    assert!(stdout.contains("=== 2 seeds (3, 4) pooled ==="), "{stdout}");
+    // `sim compare` on the run directory prints the demo's pooled tables
+    let md = std::fs::read_to_string(out.join("ablation.md")).expect("ablation.md");
+    assert!(md.contains("| both-pointmap | both-depth | 3, 4 |"), "{md}");
+    let compare = dualcot()
+        .args(["sim", "compare"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        compare.status.success(),
+        "{}",
+        String::from_utf8_lossy(&compare.stderr)
+    );
+    assert_eq!(String::from_utf8_lossy(&compare.stdout), md);
+    // an unknown teacher and a pair naming no variant are errors that say so
+    let bad = dualcot()
+        .args(["demo", "--teachers", "normals", "--out"])
+        .arg(tmp("demo-smoke-bad-teacher"))
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        !bad.status.success() && e.contains("unknown teacher `normals` (known: depth, pointmap)"),
+        "{e}"
+    );
+    let bad = dualcot()
+        .args(["sim", "compare", "--pair", "visual:none"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&bad.stderr);
+    assert!(
+        !bad.status.success()
+            && e.contains("no variant `visual` (have: both-depth, both-pointmap)"),
+        "{e}"
     );
 }
 

@@ -16,6 +16,7 @@ pub const SIM_VERSION: u32 = 2;
 pub mod agreement;
 pub mod bench;
 pub mod chain;
+pub mod compare;
 pub mod ensemble;
 pub mod episode;
 pub mod error;
@@ -32,6 +33,7 @@ pub mod world;
 
 pub use agreement::{AgreementLog, AgreementSummary};
 pub use chain::ChainCounts;
+pub use compare::{pair, Ablation, Paired};
 pub use ensemble::ChunkEnsemble;
 pub use episode::{record_episode, Episode, Frame, RecordOptions};
 pub use error::SimError;
@@ -41,6 +43,8 @@ pub use grasps::{Closing, GraspLog, GraspSummary, Held};
 pub use policy::{make_policy, ExpertPolicy, NoopPolicy, Observation, Policy, RandomPolicy};
 pub use render::{DepthImage, Renderer, RgbImage, View, Views};
 pub use report::{write_report, write_report_against};
-pub use stats::{fisher_greater, interval_cell, versus_baseline, wilson_interval, Z_95};
+pub use stats::{
+    fisher_greater, interval_cell, mcnemar_greater, versus_baseline, wilson_interval, Z_95,
+};
 pub use task::{Goal, Relation, Suite, Task, INIT_STATES};
 pub use world::{Action, World};

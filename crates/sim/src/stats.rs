@@ -40,6 +40,23 @@ pub fn fisher_greater(k_a: usize, n_a: usize, k_b: usize, n_b: usize) -> f64 {
     tail.min(1.0)
 }
 
+/// One-sided exact McNemar test on paired episodes: of the episodes exactly one of two policies
+/// solved, A alone solved `only_a` and B alone `only_b`; with no difference each of those
+/// `n = only_a + only_b` is A's with probability 1/2, so p = P(X >= only_a), X ~ Bin(n, 1/2).
+/// Episodes both or neither solved carry no evidence. No discordant episode: 1.
+pub fn mcnemar_greater(only_a: usize, only_b: usize) -> f64 {
+    let n = only_a + only_b;
+    let mut ln_fact = vec![0.0f64; n + 1];
+    for i in 1..=n {
+        ln_fact[i] = ln_fact[i - 1] + (i as f64).ln();
+    }
+    let half_n = n as f64 * std::f64::consts::LN_2;
+    let tail: f64 = (only_a..=n)
+        .map(|x| (ln_fact[n] - ln_fact[x] - ln_fact[n - x] - half_n).exp())
+        .sum();
+    tail.min(1.0)
+}
+
 /// `k/n (lo–hi)`: episodes solved of those run and the rate's 95 % Wilson interval in %.
 pub fn interval_cell(successes: usize, n: usize) -> String {
     let (lo, hi) = wilson_interval(successes, n, Z_95);
@@ -120,6 +137,25 @@ mod tests {
         // no evidence either way, and a worse A
         assert_eq!(fisher_greater(0, 30, 0, 30), 1.0);
         assert!(fisher_greater(0, 30, 5, 30) > 0.99);
+    }
+
+    #[test]
+    fn mcnemar_matches_binomial_tails() {
+        // Python: sum(comb(n, x) for x in range(a, n + 1)) / 2**n, n = a + b
+        let cases = [
+            ((7, 1), 0.03515625),
+            ((10, 3), 0.046142578125),
+            ((3, 3), 0.65625),
+            ((20, 8), 0.017_849_069_088_697_433),
+            ((0, 4), 1.0),
+        ];
+        for ((a, b), want) in cases {
+            let got = mcnemar_greater(a, b);
+            assert!((got - want).abs() < 1e-7, "{a}/{b}: {got} vs {want}");
+        }
+        assert_eq!(mcnemar_greater(0, 0), 1.0);
+        // the direction matters: B above A is no evidence for A
+        assert!(mcnemar_greater(1, 7) > 0.99);
     }
 
     #[test]
