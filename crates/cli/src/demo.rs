@@ -495,22 +495,20 @@ fn run_seed(
     let config_path = assets.config.clone();
     // the first `both` trains first: with a budget it takes what fits and every other variant
     // then trains as many steps as it did; without one every variant trains exactly --steps.
+    let lead = variants.iter().find(|v| v.mode == CotMode::Both).cloned();
     let mut order = variants.to_vec();
-    let lead = order.iter().position(|v| v.mode == CotMode::Both);
-    if let Some(i) = lead {
-        let first = order.remove(i);
-        order.insert(0, first);
-    }
-    let lead = lead.map(|_| order[0].clone());
+    // stable: the lead first, the others in their order
+    order.sort_by_key(|v| Some(v) != lead.as_ref());
     let trained_dir = |v: &Variant| out.join(format!("train-{}", v.name()));
     let mut results: Vec<(Variant, sim::EvalReport)> = Vec::new();
     if args.jobs <= 1 {
         let mut steps = args.steps;
         for v in &order {
             let name = v.name();
-            let minutes = match Some(v) == lead.as_ref() {
-                true => training_minutes()?,
-                false => None,
+            let minutes = if Some(v) == lead.as_ref() {
+                training_minutes()?
+            } else {
+                None
             };
             next(format!(
                 "training cot = {name}, {} (aux LM pretraining first when the linguistic stream is on)",

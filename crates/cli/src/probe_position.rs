@@ -46,8 +46,8 @@ pub struct PositionArgs {
 
 /// One probe frame: the two cameras, the instruction, and where its named object is.
 struct ProbeFrame {
-    agent: sim::RgbImage,
-    wrist: sim::RgbImage,
+    agent: image::RgbImage,
+    wrist: image::RgbImage,
     instruction: String,
     /// Which task (of the suites, in order): the group a task-only read-out averages over.
     task: usize,
@@ -84,21 +84,16 @@ impl Policy for Capturing {
             let named = task.goals.first().map(|g| g.obj).ok_or_else(|| {
                 SimError::Config(format!("task {:?} has no sub-task", task.instruction))
             })?;
-            let image = |img: &Option<sim::RgbImage>| {
-                img.clone().ok_or_else(|| SimError::Policy {
-                    policy: "expert".into(),
-                    message: "the evaluator rendered no image".into(),
-                })
-            };
+            let task_index = self
+                .tasks
+                .iter()
+                .position(|t| *t == obs.instruction)
+                .ok_or_else(|| SimError::UnknownInstruction(obs.instruction.clone()))?;
             self.frames.push(ProbeFrame {
-                agent: image(&obs.agent_rgb)?,
-                wrist: image(&obs.wrist_rgb)?,
+                agent: to_image(&obs.agent_rgb)?,
+                wrist: to_image(&obs.wrist_rgb)?,
                 instruction: obs.instruction.clone(),
-                task: self
-                    .tasks
-                    .iter()
-                    .position(|t| *t == obs.instruction)
-                    .unwrap_or(usize::MAX),
+                task: task_index,
                 init: self.first + (self.episodes - 1) % self.count,
                 xyz: obs.world.objects[named].pos,
             });
@@ -158,15 +153,13 @@ fn features(loaded: &LoadedPolicy, frames: &[ProbeFrame]) -> Result<(Option<Tens
             .map(|f| {
                 cameras
                     .iter()
-                    .map(|c| {
-                        to_image(&Some(match c {
-                            SimCamera::Agent => f.agent.clone(),
-                            SimCamera::Wrist => f.wrist.clone(),
-                        }))
+                    .map(|c| match c {
+                        SimCamera::Agent => f.agent.clone(),
+                        SimCamera::Wrist => f.wrist.clone(),
                     })
-                    .collect::<Result<Vec<_>, _>>()
+                    .collect()
             })
-            .collect::<Result<_, _>>()?;
+            .collect();
         let obs = chunk
             .iter()
             .zip(&images)

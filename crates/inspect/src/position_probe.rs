@@ -75,13 +75,13 @@ impl Ridge {
                 x.size()[0]
             )));
         }
-        let rows = |keep: bool| -> Result<Tensor> {
+        let rows = |keep: bool| {
             let idx: Vec<i64> = (0..val.len() as i64)
                 .filter(|&i| val[i as usize] == keep)
                 .collect();
-            Ok(Tensor::from_slice(&idx))
+            Tensor::from_slice(&idx)
         };
-        let (tr, va) = (rows(false)?, rows(true)?);
+        let (tr, va) = (rows(false), rows(true));
         let candidates = fit_all(
             &x.f_index_select(0, &tr)?,
             &y.f_index_select(0, &tr)?,

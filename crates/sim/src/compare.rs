@@ -8,7 +8,7 @@
 //! over seeds.
 
 use crate::eval::EvalReport;
-use crate::stats::{interval_cell, mcnemar_greater};
+use crate::stats::{interval_cell, mcnemar_greater, p_cell};
 use crate::task::Suite;
 use crate::SimError;
 use std::collections::{BTreeMap, BTreeSet};
@@ -117,8 +117,27 @@ impl Ablation {
                 )));
             }
         }
-        if reports.is_empty() {
+        let suites = |r: &EvalReport| r.suites.iter().map(|s| s.suite).collect::<Vec<_>>();
+        let mut all = reports
+            .iter()
+            .flat_map(|(v, by_seed)| by_seed.iter().map(move |(seed, r)| (v, seed, r)));
+        let Some((v0, seed0, first)) = all.next() else {
             return Err(SimError::Config("no evaluations to compare".into()));
+        };
+        // pooled rates are per suite: every evaluation must have run the same suites
+        if let Some((v, seed, r)) = all.find(|(_, _, r)| suites(r) != suites(first)) {
+            let names = |r: &EvalReport| {
+                suites(r)
+                    .iter()
+                    .map(|s| s.name())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            };
+            return Err(SimError::Config(format!(
+                "`{v}` (seed {seed}) evaluated the suites {}, `{v0}` (seed {seed0}) {}",
+                names(r),
+                names(first)
+            )));
         }
         Ok(Self { reports })
     }
@@ -372,14 +391,6 @@ impl Ablation {
     }
 }
 
-fn p_cell(p: f64) -> String {
-    if p < 0.001 {
-        "< 0.001".into()
-    } else {
-        format!("{p:.3}")
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -514,6 +525,16 @@ mod tests {
             .unwrap()
             .to_string()
             .contains("two evaluations of variant `none` for seed 0"));
+        let goal = report("c", 1, 21, &[(Suite::Goal, vec![ones("1100")])]);
+        let mixed = Ablation::new(vec![
+            ("none".into(), 0, a.clone()),
+            ("none".into(), 1, goal),
+        ]);
+        let e = mixed.err().unwrap().to_string();
+        assert!(
+            e.contains("`none` (seed 1) evaluated the suites goal, `none` (seed 0) spatial"),
+            "{e}"
+        );
         let ab = Ablation::new(vec![("none".into(), 0, a)]).unwrap();
         assert!(ab
             .paired("none", "both")

@@ -57,6 +57,15 @@ pub fn mcnemar_greater(only_a: usize, only_b: usize) -> f64 {
     tail.min(1.0)
 }
 
+/// A p-value as the tables print it: three decimals, or `< 0.001`.
+pub fn p_cell(p: f64) -> String {
+    if p < 0.001 {
+        "< 0.001".into()
+    } else {
+        format!("{p:.3}")
+    }
+}
+
 /// `k/n (lo–hi)`: episodes solved of those run and the rate's 95 % Wilson interval in %.
 pub fn interval_cell(successes: usize, n: usize) -> String {
     let (lo, hi) = wilson_interval(successes, n, Z_95);
@@ -77,12 +86,7 @@ pub fn versus_baseline(
     let (mut above, mut not) = (Vec::new(), Vec::new());
     for ((name, k, n), (_, kb, nb)) in suites.iter().zip(baseline) {
         let p = fisher_greater(*k, *n, *kb, *nb);
-        let shown = if p < 0.001 {
-            "< 0.001".to_string()
-        } else {
-            format!("{p:.3}")
-        };
-        ps.push(format!("{name} {shown}"));
+        ps.push(format!("{name} {}", p_cell(p)));
         if p < 0.05 {
             above.push(name.as_str());
         } else {
